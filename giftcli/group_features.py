@@ -1,0 +1,74 @@
+"""Group features: the vanilla CNN run on every warp, sampled at the warped keypoints.
+
+Feature-sampling convention (the one place it is defined): a feature map of stride
+``t`` has its cell j centred over input pixels ``t*j .. t*j + t-1``, i.e. at pixel
+coordinate ``t*j + (t-1)/2``. A keypoint at pixel x therefore sits at feature index
+``x_f = (x + 0.5) / t - 0.5`` and is read by bilinear interpolation there
+(``grid_sample`` with ``align_corners=False`` and border padding, whose normalised
+coordinate ``2 (x_f + 0.5) / W_f - 1`` is that same position).
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .group_sampling import GroupGrid, warp_group
+from .networks import VanillaCNN, normalize_image
+
+
+def sample_feature_map(fmap: torch.Tensor, points: torch.Tensor, stride: int) -> torch.Tensor:
+    """Bilinearly sample a (B, C, Hf, Wf) map at (B, N, 2) pixel points -> (B, N, C)."""
+    hf, wf = fmap.shape[-2:]
+    size = points.new_tensor([wf * stride, hf * stride])
+    grid = (2.0 * (points + 0.5) / size - 1.0).unsqueeze(1)  # (B, 1, N, 2)
+    out = F.grid_sample(fmap, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return out[:, :, 0].transpose(1, 2)
+
+
+def _run_cnn(cnn: VanillaCNN, images: list[np.ndarray], device: torch.device) -> torch.Tensor:
+    batch = torch.from_numpy(np.stack(images)).to(device)
+    return cnn(normalize_image(batch))
+
+
+@torch.no_grad()
+def compute_group_features(
+    cnn: VanillaCNN,
+    image: np.ndarray,
+    keypoints: np.ndarray,
+    grid: GroupGrid,
+    device: torch.device,
+    batched: bool = True,
+) -> torch.Tensor:
+    """Group features of each keypoint.
+
+    Warps that share an output size (at each scale, the +-90, the +-45 and the 0
+    degree warps) go through the CNN as one batch; ``batched=False`` runs the
+    reference way, one batch-1 pass per group element (same result).
+
+    Args:
+        cnn: the vanilla CNN (extractor).
+        image: (H, W, 3) uint8 RGB.
+        keypoints: (N, 2) pixel-centre coordinates.
+        grid: group elements to sample.
+        device: where the CNN runs.
+
+    Returns:
+        (N, C, S, R) float32 tensor on ``device``: scale on axis 2, rotation on axis 3.
+    """
+    warps = warp_group(image, keypoints, grid)
+    n = len(keypoints)
+    feats = torch.zeros(grid.size, n, cnn.out_channels, device=device)
+    if n == 0:
+        return feats.permute(1, 2, 0).reshape(0, cnn.out_channels, grid.num_scales, -1)
+    groups: dict[tuple[int, int], list[int]] = defaultdict(list)
+    for k, img in enumerate(warps.images):
+        groups[img.shape[:2] if batched else (k, k)].append(k)
+    for members in groups.values():
+        fmap = _run_cnn(cnn, [warps.images[k] for k in members], device)
+        pts = torch.from_numpy(np.stack([warps.points[k] for k in members])).float().to(device)
+        feats[members] = sample_feature_map(fmap, pts, cnn.stride)
+    return feats.permute(1, 2, 0).reshape(n, cnn.out_channels, grid.num_scales, grid.num_rotations)

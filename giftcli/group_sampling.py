@@ -1,0 +1,167 @@
+"""Scale x rotation group sampling: whole-image warps and the keypoints they move.
+
+Coordinate convention (used everywhere in gift): pixel centres sit at integer
+coordinates, the centre of the top-left pixel is (0, 0) and x points right, y down
+(OpenCV's and hloc's convention).
+
+A group element g = (s, theta) acts on the image as ``M = s * R(theta)`` about the
+image centre, with ``R(theta) = [[cos, -sin], [sin, cos]]``: a positive angle turns
+image content clockwise on screen (+x goes to +y). Each warp keeps the whole image
+(its output is the bounding box of the transformed image, so nothing is cropped)
+and fills the border with gray 127, which the network input normalisation maps to 0.
+
+The bounding box is computed on the pixel *area* (corners at -0.5 and size-0.5), so
+that a 90 degree rotation is an exact pixel permutation and a warp at scale 1/2 puts
+each output pixel centred over a 2x2 block of input pixels. With this choice the
+warp of ``rot90(I)`` at angle theta is the same array as the warp of ``I`` at
+theta + 90: Lemma 1 of the paper holds up to interpolation rounding.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+BORDER_VALUE = 127
+BLUR_KERNEL = (5, 5)
+BLUR_SIGMA = 1.5
+
+
+@dataclass(frozen=True)
+class GroupGrid:
+    """The sampled group elements: ``num_scales`` scales x the listed rotations.
+
+    Scales are ``scale_step ** i`` for i = 0..num_scales-1. ``cyclic`` says that the
+    rotations cover the full circle evenly, so the rotation axis wraps around.
+    """
+
+    num_scales: int = 5
+    scale_step: float = 0.5
+    rotations_deg: tuple[float, ...] = (-90.0, -45.0, 0.0, 45.0, 90.0)
+    cyclic: bool = False
+
+    def __post_init__(self) -> None:
+        if self.num_scales < 1 or not self.rotations_deg:
+            raise ValueError("a group grid needs at least one scale and one rotation")
+        if not 0.0 < self.scale_step <= 1.0:
+            raise ValueError(f"scale_step must be in (0, 1], got {self.scale_step}")
+        if self.cyclic:
+            steps = np.diff(np.asarray(self.rotations_deg + (self.rotations_deg[0] + 360,)))
+            if not np.allclose(steps, steps[0]):
+                raise ValueError("a cyclic grid needs evenly spaced rotations over 360 deg")
+
+    @property
+    def scales(self) -> tuple[float, ...]:
+        return tuple(self.scale_step**i for i in range(self.num_scales))
+
+    @property
+    def num_rotations(self) -> int:
+        return len(self.rotations_deg)
+
+    @property
+    def size(self) -> int:
+        return self.num_scales * self.num_rotations
+
+    def to_dict(self) -> dict:
+        return {
+            "num_scales": self.num_scales,
+            "scale_step": self.scale_step,
+            "rotations_deg": list(self.rotations_deg),
+            "cyclic": self.cyclic,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> GroupGrid:
+        return cls(
+            num_scales=int(d["num_scales"]),
+            scale_step=float(d["scale_step"]),
+            rotations_deg=tuple(float(r) for r in d["rotations_deg"]),
+            cyclic=bool(d["cyclic"]),
+        )
+
+
+GIFT_GRID = GroupGrid()
+"""GIFT's grid: 5 scales x 5 rotations over half a circle (-90..90 deg)."""
+
+GIFT_R_GRID = GroupGrid(rotations_deg=tuple(-180.0 + 45.0 * j for j in range(8)), cyclic=True)
+"""The rotation-cyclic grid of ``gift-r``: 5 scales x 8 rotations over the full circle."""
+
+
+def group_affine(width: int, height: int, scale: float, angle_deg: float):
+    """Affine map of one group element and the size of its bounding-box output.
+
+    Returns:
+        ``(A, (out_w, out_h))`` with ``A`` a 2x3 float64 matrix that maps pixel
+        coordinates of the input to pixel coordinates of the warped image.
+    """
+    theta = np.deg2rad(angle_deg)
+    c, s = np.cos(theta), np.sin(theta)
+    # Snap exact multiples of 90 deg so that those warps are exact permutations.
+    c, s = (round(v) if abs(v - round(v)) < 1e-12 else v for v in (c, s))
+    m = scale * np.array([[c, -s], [s, c]])
+    centre = np.array([width / 2.0, height / 2.0])  # in area coordinates (x + 0.5)
+    corners = np.array([[0, 0], [width, 0], [width, height], [0, height]], float)
+    moved = (corners - centre) @ m.T
+    lo, hi = moved.min(axis=0), moved.max(axis=0)
+    out_w, out_h = (max(1, int(round(v))) for v in hi - lo)
+    # area coords u = x + 0.5:  u' = M (u - centre) - lo   ->   x' = M x + offset
+    offset = m @ (0.5 - centre) - lo - 0.5
+    return np.hstack([m, offset[:, None]]), (out_w, out_h)
+
+
+def warp_points(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 2x3 affine map to (N, 2) points."""
+    return points @ affine[:, :2].T + affine[:, 2]
+
+
+@dataclass
+class GroupWarps:
+    """The warped images of one input and the keypoints moved into each of them.
+
+    ``images[k]`` and ``points[k]`` belong to group element k, scale-major:
+    ``k = scale_index * grid.num_rotations + rotation_index``.
+    """
+
+    grid: GroupGrid
+    images: list[np.ndarray]
+    affines: list[np.ndarray]
+    points: list[np.ndarray]
+
+
+def warp_group(image: np.ndarray, keypoints: np.ndarray, grid: GroupGrid) -> GroupWarps:
+    """Warp an image and its keypoints by every element of ``grid``.
+
+    Before the warps of each scale level after the first, the working image is
+    blurred once more (5x5, sigma 1.5) at full resolution, so level i is blurred i
+    times: the cumulative anti-aliasing of the reference implementation.
+
+    Args:
+        image: (H, W, 3) uint8 RGB image.
+        keypoints: (N, 2) float keypoints in pixel-centre coordinates.
+        grid: the group elements to sample.
+    """
+    if image.ndim != 3 or image.dtype != np.uint8:
+        raise ValueError(f"expected an (H, W, 3) uint8 image, got {image.shape} {image.dtype}")
+    height, width = image.shape[:2]
+    keypoints = np.asarray(keypoints, np.float64).reshape(-1, 2)
+    work = image
+    images, affines, points = [], [], []
+    for si, scale in enumerate(grid.scales):
+        if si > 0:
+            work = cv2.GaussianBlur(work, BLUR_KERNEL, BLUR_SIGMA)
+        for angle in grid.rotations_deg:
+            affine, size = group_affine(width, height, scale, angle)
+            warped = cv2.warpAffine(
+                work,
+                affine,
+                size,
+                flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=(BORDER_VALUE,) * 3,
+            )
+            images.append(warped)
+            affines.append(affine)
+            points.append(warp_points(affine, keypoints))
+    return GroupWarps(grid=grid, images=images, affines=affines, points=points)

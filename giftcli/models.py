@@ -1,0 +1,110 @@
+"""Learned descriptor models (GIFT, GIFT-R, VCNN) built from their architecture settings."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from .group_features import compute_group_features, sample_feature_map
+from .group_sampling import GroupGrid
+from .networks import BilinearGroupEmbedder, VanillaCNN, l2_normalize, normalize_image
+
+KEYPOINT_CHUNK = 4096
+"""Keypoints embedded per group-CNN pass: bounds memory for dense keypoint sets."""
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    """Architecture of a learned descriptor; stored with its weights in the manifest.
+
+    ``kind`` is ``"gift"`` (group features + group CNNs + bilinear pooling) or
+    ``"vcnn"`` (a plain CNN feature map sampled at the keypoints).
+    """
+
+    kind: str
+    cnn_channels: tuple[int, ...]
+    cnn_pool_after: tuple[int, ...]
+    grid: GroupGrid | None = None
+    alpha: int = 8
+    beta: int = 16
+
+    def to_dict(self) -> dict:
+        d = {
+            "kind": self.kind,
+            "cnn_channels": list(self.cnn_channels),
+            "cnn_pool_after": list(self.cnn_pool_after),
+        }
+        if self.kind == "gift":
+            d.update(grid=self.grid.to_dict(), alpha=self.alpha, beta=self.beta)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelSettings:
+        kind = d.get("kind")
+        if kind not in ("gift", "vcnn"):
+            raise ValueError(f"unknown model kind {kind!r}; expected 'gift' or 'vcnn'")
+        return cls(
+            kind=kind,
+            cnn_channels=tuple(int(c) for c in d["cnn_channels"]),
+            cnn_pool_after=tuple(int(p) for p in d["cnn_pool_after"]),
+            grid=GroupGrid.from_dict(d["grid"]) if kind == "gift" else None,
+            alpha=int(d.get("alpha", 8)),
+            beta=int(d.get("beta", 16)),
+        )
+
+
+class GIFTModel(nn.Module):
+    """Vanilla CNN over the group warps, then the bilinear group embedder."""
+
+    def __init__(self, settings: ModelSettings) -> None:
+        super().__init__()
+        self.settings = settings
+        self.grid = settings.grid
+        self.extractor = VanillaCNN(settings.cnn_channels, settings.cnn_pool_after)
+        self.embedder = BilinearGroupEmbedder(
+            self.extractor.out_channels,
+            settings.alpha,
+            settings.beta,
+            settings.grid.cyclic,
+        )
+        self.dim = self.embedder.out_dim
+
+    @torch.no_grad()
+    def describe(self, image: np.ndarray, keypoints: np.ndarray, batched: bool = True):
+        """(H, W, 3) uint8 RGB + (N, 2) keypoints -> (N, D) float32 unit descriptors."""
+        device = next(self.parameters()).device
+        gfeats = compute_group_features(
+            self.extractor, image, keypoints, self.grid, device, batched=batched
+        )
+        chunks = [self.embedder(c) for c in gfeats.split(KEYPOINT_CHUNK)]
+        out = torch.cat(chunks) if chunks else gfeats.new_zeros(0, self.dim)
+        return out.cpu().numpy().astype(np.float32)
+
+
+class VCNNModel(nn.Module):
+    """The paper's VCNN baseline: one CNN pass, descriptors read off its feature map."""
+
+    def __init__(self, settings: ModelSettings) -> None:
+        super().__init__()
+        self.settings = settings
+        self.extractor = VanillaCNN(settings.cnn_channels, settings.cnn_pool_after)
+        self.dim = self.extractor.out_channels
+
+    @torch.no_grad()
+    def describe(self, image: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 RGB + (N, 2) keypoints -> (N, D) float32 unit descriptors."""
+        device = next(self.parameters()).device
+        if len(keypoints) == 0:
+            return np.zeros((0, self.dim), np.float32)
+        fmap = self.extractor(normalize_image(torch.from_numpy(image[None]).to(device)))
+        pts = torch.as_tensor(np.asarray(keypoints), dtype=torch.float32, device=device)
+        desc = l2_normalize(sample_feature_map(fmap, pts[None], self.extractor.stride)[0])
+        return desc.cpu().numpy().astype(np.float32)
+
+
+def build_model(settings: ModelSettings) -> GIFTModel | VCNNModel:
+    """A fresh (randomly initialised) model with the given architecture."""
+    return GIFTModel(settings) if settings.kind == "gift" else VCNNModel(settings)

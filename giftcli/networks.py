@@ -1,0 +1,136 @@
+"""The GIFT networks: the vanilla CNN, the group CNNs and bilinear pooling.
+
+Pure ``nn.Module`` code: no I/O, no device choice, no image handling.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def l2_normalize(x: torch.Tensor, dim: int = 1, eps: float = 1e-6) -> torch.Tensor:
+    """Divide by the L2 norm along ``dim``, the norm clamped at ``eps``."""
+    return x / x.norm(dim=dim, keepdim=True).clamp_min(eps)
+
+
+class VanillaCNN(nn.Module):
+    """Bias-free 5x5 convs with InstanceNorm and ReLU (none after the last layer).
+
+    A 2x2 average pool follows each layer listed in ``pool_after``; the output is
+    L2-normalised over channels. GIFT's extractor is ``channels=(16, 32, 32, 32)``,
+    ``pool_after=(1,)`` (32-d map at 1/2 resolution); the paper's VCNN baseline has
+    three pools and a 128-d map.
+
+    Shape:
+        - Input: (B, 3, H, W), normalised with :func:`normalize_image`.
+        - Output: (B, C, H / stride, W / stride) with ``stride = 2 ** len(pool_after)``.
+    """
+
+    def __init__(
+        self,
+        channels: tuple[int, ...] = (16, 32, 32, 32),
+        pool_after: tuple[int, ...] = (1,),
+    ) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        in_ch = 3
+        for i, out_ch in enumerate(channels):
+            layers.append(nn.Conv2d(in_ch, out_ch, 5, padding=2, bias=False))
+            layers.append(nn.InstanceNorm2d(out_ch))
+            if i < len(channels) - 1:
+                layers.append(nn.ReLU(inplace=True))
+            if i in pool_after:
+                layers.append(nn.AvgPool2d(2, 2))
+            in_ch = out_ch
+        self.layers = nn.Sequential(*layers)
+        self.out_channels = in_ch
+        self.stride = 2 ** len(pool_after)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return l2_normalize(self.layers(x), dim=1)
+
+
+def normalize_image(images: torch.Tensor) -> torch.Tensor:
+    """uint8 RGB (B, H, W, 3) -> float (B, 3, H, W) as ``(x - 127) / 128``."""
+    return (images.permute(0, 3, 1, 2).float() - 127.0) / 128.0
+
+
+class GroupConv(nn.Module):
+    """A 3x3 convolution over the (scale, rotation) grid of group features.
+
+    Zero padding on the scale axis; on the rotation axis zero padding, or circular
+    padding when the rotations cover the full circle (``cyclic``), which makes the
+    layer exactly equivariant to cyclic rotation shifts.
+    """
+
+    def __init__(self, in_ch: int, out_ch: int, cyclic: bool) -> None:
+        super().__init__()
+        self.cyclic = cyclic
+        self.conv = nn.Conv2d(in_ch, out_ch, 3, padding=(1, 0) if cyclic else 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.cyclic:
+            x = F.pad(x, (1, 1, 0, 0), mode="circular")
+        return self.conv(x)
+
+
+class GroupCNNBranch(nn.Module):
+    """Six group-conv layers: two residual blocks (1x1 shortcuts) and a plain block.
+
+    Shape:
+        - Input: (N, C_in, S, R) group features.
+        - Output: (N, out_channels, S, R).
+    """
+
+    def __init__(
+        self,
+        in_ch: int = 32,
+        width: int = 64,
+        out_channels: int = 8,
+        cyclic: bool = False,
+    ) -> None:
+        super().__init__()
+        self.res1 = nn.ModuleList(
+            [GroupConv(in_ch, width, cyclic), GroupConv(width, width, cyclic)]
+        )
+        self.short1 = nn.Conv2d(in_ch, width, 1)
+        self.res2 = nn.ModuleList(
+            [GroupConv(width, width, cyclic), GroupConv(width, width, cyclic)]
+        )
+        self.short2 = nn.Conv2d(width, width, 1)
+        self.head = nn.ModuleList(
+            [GroupConv(width, width, cyclic), GroupConv(width, out_channels, cyclic)]
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = F.relu(self.res1[1](F.relu(self.res1[0](x))) + self.short1(x))
+        x = F.relu(self.res2[1](F.relu(self.res2[0](x))) + self.short2(x))
+        return self.head[1](F.relu(self.head[0](x)))
+
+
+class BilinearGroupEmbedder(nn.Module):
+    """Two group CNNs whose outputs are bilinearly pooled over the group.
+
+    The descriptor is the sum over group elements g of the outer products
+    ``alpha_g beta_g^T`` (8 x 16 = 128 values, row-major), L2-normalised.
+
+    Shape:
+        - Input: (N, C, S, R) group features.
+        - Output: (N, alpha * beta) unit-norm descriptors.
+    """
+
+    def __init__(
+        self, in_ch: int = 32, alpha: int = 8, beta: int = 16, cyclic: bool = False
+    ) -> None:
+        super().__init__()
+        self.alpha = GroupCNNBranch(in_ch, out_channels=alpha, cyclic=cyclic)
+        self.beta = GroupCNNBranch(in_ch, out_channels=beta, cyclic=cyclic)
+        self.out_dim = alpha * beta
+
+    def forward(self, group_feats: torch.Tensor) -> torch.Tensor:
+        a = self.alpha(group_feats).flatten(2)  # (N, alpha, G)
+        b = self.beta(group_feats).flatten(2)  # (N, beta, G)
+        pooled = torch.bmm(a, b.transpose(1, 2)).flatten(1)
+        return l2_normalize(pooled, dim=1)
