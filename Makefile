@@ -37,3 +37,14 @@ bench: install
 
 clean:
 	rm -rf $(VENV) results build dist
+
+# Training/validation images: Debian's wallpaper packages, unpacked into data/ (ignored).
+WALLPAPER_PKGS := gnome-backgrounds mate-backgrounds plasma-workspace-wallpapers ukui-wallpapers
+data: data/.stamp
+
+data/.stamp:
+	mkdir -p data/debs data/wallpapers
+	apt-get update -qq || true
+	cd data/debs && apt-get download $(WALLPAPER_PKGS)
+	for f in data/debs/*.deb; do dpkg -x "$$f" data/wallpapers; done
+	touch $@

@@ -57,6 +57,24 @@ class H5FeatureSink:
         self.writer.close()
 
 
+class TeeSink:
+    """The same features into several sinks (e.g. HDF5 and a COLMAP database)."""
+
+    def __init__(self, sinks: list[FeatureSink]) -> None:
+        self.sinks = sinks
+
+    def done_names(self) -> set[str]:
+        return set.intersection(*(s.done_names() for s in self.sinks))
+
+    def put(self, name: str, features: ImageFeatures) -> None:
+        for s in self.sinks:
+            s.put(name, features)
+
+    def close(self) -> None:
+        for s in self.sinks:
+            s.close()
+
+
 def describe_image(
     image: np.ndarray,
     detector: DoGDetector | GridDetector,

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .group_sampling import GroupGrid, warp_group
+from .group_sampling import GroupGrid, GroupWarps, warp_group
 from .networks import VanillaCNN, normalize_image
 
 
@@ -34,6 +34,36 @@ def _run_cnn(cnn: VanillaCNN, images: list[np.ndarray], device: torch.device) ->
     return cnn(normalize_image(batch))
 
 
+def group_features_from_warps(
+    cnn: VanillaCNN, warps: GroupWarps, device: torch.device, batched: bool = True
+) -> torch.Tensor:
+    """Run the CNN over prepared warps and sample it at their keypoints (differentiable).
+
+    Warps that share an output size (at each scale, the +-90, the +-45 and the 0
+    degree warps) go through the CNN as one batch; ``batched=False`` runs the
+    reference way, one batch-1 pass per group element (same result).
+
+    Returns:
+        (N, C, S, R) float32 tensor on ``device``: scale on axis 2, rotation on axis 3.
+    """
+    grid = warps.grid
+    n = len(warps.points[0])
+    channels = cnn.out_channels
+    if n == 0:
+        return torch.zeros(0, channels, grid.num_scales, grid.num_rotations, device=device)
+    groups: dict[tuple[int, int], list[int]] = defaultdict(list)
+    for k, img in enumerate(warps.images):
+        groups[img.shape[:2] if batched else (k, k)].append(k)
+    per_element: list[torch.Tensor | None] = [None] * grid.size
+    for members in groups.values():
+        fmap = _run_cnn(cnn, [warps.images[k] for k in members], device)
+        pts = torch.from_numpy(np.stack([warps.points[k] for k in members])).float().to(device)
+        for k, f in zip(members, sample_feature_map(fmap, pts, cnn.stride), strict=True):
+            per_element[k] = f
+    feats = torch.stack(per_element, dim=2)  # (N, C, G), scale-major
+    return feats.reshape(n, channels, grid.num_scales, grid.num_rotations)
+
+
 @torch.no_grad()
 def compute_group_features(
     cnn: VanillaCNN,
@@ -43,11 +73,7 @@ def compute_group_features(
     device: torch.device,
     batched: bool = True,
 ) -> torch.Tensor:
-    """Group features of each keypoint.
-
-    Warps that share an output size (at each scale, the +-90, the +-45 and the 0
-    degree warps) go through the CNN as one batch; ``batched=False`` runs the
-    reference way, one batch-1 pass per group element (same result).
+    """Group features of each keypoint of an (H, W, 3) uint8 RGB image.
 
     Args:
         cnn: the vanilla CNN (extractor).
@@ -55,20 +81,9 @@ def compute_group_features(
         keypoints: (N, 2) pixel-centre coordinates.
         grid: group elements to sample.
         device: where the CNN runs.
+        batched: batch same-size warps (see :func:`group_features_from_warps`).
 
     Returns:
         (N, C, S, R) float32 tensor on ``device``: scale on axis 2, rotation on axis 3.
     """
-    warps = warp_group(image, keypoints, grid)
-    n = len(keypoints)
-    feats = torch.zeros(grid.size, n, cnn.out_channels, device=device)
-    if n == 0:
-        return feats.permute(1, 2, 0).reshape(0, cnn.out_channels, grid.num_scales, -1)
-    groups: dict[tuple[int, int], list[int]] = defaultdict(list)
-    for k, img in enumerate(warps.images):
-        groups[img.shape[:2] if batched else (k, k)].append(k)
-    for members in groups.values():
-        fmap = _run_cnn(cnn, [warps.images[k] for k in members], device)
-        pts = torch.from_numpy(np.stack([warps.points[k] for k in members])).float().to(device)
-        feats[members] = sample_feature_map(fmap, pts, cnn.stride)
-    return feats.permute(1, 2, 0).reshape(n, cnn.out_channels, grid.num_scales, grid.num_rotations)
+    return group_features_from_warps(cnn, warp_group(image, keypoints, grid), device, batched)

@@ -1,43 +1,15 @@
-"""The ``gift`` command line: parsing only, over the typed ``giftcli`` API."""
+"""``gift extract``."""
 
 from __future__ import annotations
 
-import logging
-import sys
 from pathlib import Path
 
 import click
 
-from . import __version__
-
-logger = logging.getLogger("giftcli")
+from .common import device_option, fail, logger, quiet_option, setup_logging
 
 
-class _OneLineFormatter(logging.Formatter):
-    def format(self, record: logging.LogRecord) -> str:
-        level = "" if record.levelno == logging.INFO else f"{record.levelname.lower()}: "
-        return f"gift: {level}{record.getMessage()}"
-
-
-def _setup_logging(quiet: bool) -> None:
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(_OneLineFormatter())
-    logger.handlers[:] = [handler]
-    logger.setLevel(logging.WARNING if quiet else logging.INFO)
-    logger.propagate = False
-
-
-def _fail(message: str) -> None:
-    raise click.ClickException(message)
-
-
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="gift")
-def cli() -> None:
-    """GIFT local features: extract, match, import into COLMAP, evaluate, train."""
-
-
-@cli.command()
+@click.command()
 @click.argument("image_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option(
     "-o",
@@ -89,14 +61,9 @@ def cli() -> None:
     type=click.Path(exists=True, file_okay=False, path_type=Path),
     help="weights folder with a manifest.json (default: the shipped weights)",
 )
-@click.option(
-    "--device",
-    type=click.Choice(["auto", "cpu", "cuda"]),
-    default="auto",
-    show_default=True,
-)
+@device_option
 @click.option("--overwrite", is_flag=True, help="recompute every image, replace the output")
-@click.option("-q", "--quiet", is_flag=True, help="no progress bar, warnings only")
+@quiet_option
 def extract(
     image_dir: Path,
     output: Path | None,
@@ -113,17 +80,17 @@ def extract(
     quiet: bool,
 ) -> None:
     """Detect keypoints and describe them for every image under IMAGE_DIR."""
-    from .descriptors import make_descriptor
-    from .detectors import make_detector
-    from .devices import resolve_device
-    from .extraction import H5FeatureSink, extract_features, provenance
-    from .h5io import OutputMismatchError
-    from .images import ImageError
-    from .weights import WeightsError
+    from ..descriptors import make_descriptor
+    from ..detectors import make_detector
+    from ..devices import resolve_device
+    from ..extraction import H5FeatureSink, TeeSink, extract_features, provenance
+    from ..h5io import OutputMismatchError
+    from ..images import ImageError
+    from ..weights import WeightsError
 
-    _setup_logging(quiet)
+    setup_logging(quiet)
     if output is None and colmap_db is None:
-        _fail("give an output: -o feats.h5 and/or --colmap-db db.db")
+        fail("give an output: -o feats.h5 and/or --colmap-db db.db")
     try:
         det = make_detector(detector, max_keypoints=max_keypoints, grid_step=grid_step)
         desc = make_descriptor(descriptor, resolve_device(device), weights)
@@ -132,15 +99,15 @@ def extract(
         if output is not None:
             sinks.append(H5FeatureSink(output, attrs, overwrite=overwrite))
         if colmap_db is not None:
-            from .colmap_db import ColmapFeatureSink
+            from ..colmap_db import ColmapFeatureSink
 
             sinks.append(ColmapFeatureSink(colmap_db, image_dir, attrs, overwrite=overwrite))
-        sink = sinks[0] if len(sinks) == 1 else _TeeSink(sinks)
+        sink = sinks[0] if len(sinks) == 1 else TeeSink(sinks)
         report = extract_features(
             image_dir, sink, det, desc, resize_max, image_list, progress=not quiet
         )
     except (ImageError, WeightsError, OutputMismatchError, ValueError) as e:
-        _fail(str(e))
+        fail(str(e))
     logger.info(
         "extracted %d image(s), skipped %d already done, %d without keypoints, %d failed",
         len(report.done),
@@ -152,27 +119,3 @@ def extract(
         raise click.ClickException(
             f"{len(report.failed)} image(s) failed: " + ", ".join(sorted(report.failed))
         )
-
-
-class _TeeSink:
-    """Writes the same features to several sinks."""
-
-    def __init__(self, sinks: list) -> None:
-        self.sinks = sinks
-
-    def done_names(self) -> set[str]:
-        return set.intersection(*(s.done_names() for s in self.sinks))
-
-    def put(self, name, features) -> None:
-        for s in self.sinks:
-            if name not in s.done_names():
-                s.put(name, features)
-
-    def close(self) -> None:
-        for s in self.sinks:
-            s.close()
-
-
-def main() -> None:
-    """Console-script entry point."""
-    cli(prog_name="gift")

@@ -1,0 +1,37 @@
+"""What every command shares: one-line log messages on stderr and one-line failures."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from typing import NoReturn
+
+import click
+
+logger = logging.getLogger("giftcli")
+
+
+class _OneLineFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        level = "" if record.levelno == logging.INFO else f"{record.levelname.lower()}: "
+        return f"gift: {level}{record.getMessage()}"
+
+
+def setup_logging(quiet: bool) -> None:
+    """Send the package logger to stderr; ``quiet`` keeps warnings and errors only."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_OneLineFormatter())
+    logger.handlers[:] = [handler]
+    logger.setLevel(logging.WARNING if quiet else logging.INFO)
+    logger.propagate = False
+
+
+def fail(message: str) -> NoReturn:
+    """Stop the command with a one-line error and exit status 1."""
+    raise click.ClickException(message)
+
+
+quiet_option = click.option("-q", "--quiet", is_flag=True, help="no progress bar, warnings only")
+device_option = click.option(
+    "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True
+)
