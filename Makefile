@@ -32,8 +32,9 @@ format: install
 demo: install
 	$(BIN)/python benchmarks/demo.py
 
-bench: install
+bench: install data
 	$(BIN)/python benchmarks/speed.py
+	$(BIN)/python benchmarks/quality.py
 
 clean:
 	rm -rf $(VENV) results build dist
