@@ -93,16 +93,21 @@ class VCNNModel(nn.Module):
         self.extractor = VanillaCNN(settings.cnn_channels, settings.cnn_pool_after)
         self.dim = self.extractor.out_channels
 
-    @torch.no_grad()
     def describe(self, image: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
         """(H, W, 3) uint8 RGB + (N, 2) keypoints -> (N, D) float32 unit descriptors."""
-        device = next(self.parameters()).device
-        if len(keypoints) == 0:
-            return np.zeros((0, self.dim), np.float32)
-        fmap = self.extractor(normalize_image(torch.from_numpy(image[None]).to(device)))
-        pts = torch.as_tensor(np.asarray(keypoints), dtype=torch.float32, device=device)
-        desc = l2_normalize(sample_feature_map(fmap, pts[None], self.extractor.stride)[0])
-        return desc.cpu().numpy().astype(np.float32)
+        return describe_with_cnn(self.extractor, image, keypoints)
+
+
+@torch.no_grad()
+def describe_with_cnn(cnn: VanillaCNN, image: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+    """Descriptors read off one CNN pass over the image at the keypoints, L2-normalised."""
+    if len(keypoints) == 0:
+        return np.zeros((0, cnn.out_channels), np.float32)
+    device = next(cnn.parameters()).device
+    fmap = cnn(normalize_image(torch.from_numpy(np.ascontiguousarray(image[None])).to(device)))
+    pts = torch.as_tensor(np.asarray(keypoints), dtype=torch.float32, device=device)
+    desc = l2_normalize(sample_feature_map(fmap, pts[None], cnn.stride)[0])
+    return desc.cpu().numpy().astype(np.float32)
 
 
 def build_model(settings: ModelSettings) -> GIFTModel | VCNNModel:

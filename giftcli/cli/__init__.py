@@ -9,6 +9,7 @@ import click
 
 from .. import __version__
 from .extract import extract
+from .train import train
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -18,6 +19,7 @@ def cli() -> None:
 
 
 cli.add_command(extract)
+cli.add_command(train)
 
 
 def main() -> None:

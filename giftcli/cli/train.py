@@ -1,0 +1,136 @@
+"""``gift train``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from .common import device_option, fail, logger, quiet_option, setup_logging
+
+
+@click.command()
+@click.argument("image_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option(
+    "-o",
+    "--output",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="weights file to write, e.g. weights/gift.pt (registered in its manifest)",
+)
+@click.option(
+    "--model", type=click.Choice(["gift", "gift-r", "vcnn"]), default="gift", show_default=True
+)
+@click.option(
+    "--image-list",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="train on these images only (names relative to IMAGE_DIR)",
+)
+@click.option(
+    "--exclude-list",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="never train on these images (e.g. benchmarks/validation_images.txt)",
+)
+@click.option(
+    "--val-dir",
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    help="validation pair set (gift bench make-synthetic output) for best-checkpoint selection",
+)
+@click.option(
+    "--run-dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    help="checkpoints and logs [default: runs/<model>]",
+)
+@click.option(
+    "--stage1-from",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="reuse a trained stage-1 extractor (runs/gift/stage1-extractor.pt)",
+)
+@click.option("--stage1-steps", type=click.IntRange(min=0), default=1200, show_default=True)
+@click.option("--stage2-steps", type=click.IntRange(min=0), default=1200, show_default=True)
+@click.option("--batch-size", type=click.IntRange(min=1), default=2, show_default=True)
+@click.option(
+    "--width",
+    type=click.IntRange(min=64),
+    default=320,
+    show_default=True,
+    help="training image width (the authors used 640)",
+)
+@click.option("--height", type=click.IntRange(min=48), default=240, show_default=True)
+@click.option(
+    "--num-points",
+    type=click.IntRange(min=8),
+    default=256,
+    show_default=True,
+    help="correspondences per pair (the authors used 512)",
+)
+@click.option("--val-every", type=click.IntRange(min=1), default=200, show_default=True)
+@click.option("--checkpoint-every", type=click.IntRange(min=1), default=25, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--resume", is_flag=True, help="continue from the checkpoints in --run-dir")
+@device_option
+@quiet_option
+def train(
+    image_dir: Path,
+    output: Path,
+    model: str,
+    image_list: Path | None,
+    exclude_list: Path | None,
+    val_dir: Path | None,
+    run_dir: Path | None,
+    stage1_from: Path | None,
+    stage1_steps: int,
+    stage2_steps: int,
+    batch_size: int,
+    width: int,
+    height: int,
+    num_points: int,
+    val_every: int,
+    checkpoint_every: int,
+    seed: int,
+    resume: bool,
+    device: str,
+    quiet: bool,
+) -> None:
+    """Train a descriptor on the images under IMAGE_DIR (synthetic homography pairs)."""
+    from ..devices import resolve_device
+    from ..images import ImageError, list_images
+    from ..training.samples import SampleConfig
+    from ..training.trainer import TrainConfig, Trainer
+
+    setup_logging(quiet)
+    try:
+        names = list_images(image_dir, image_list)
+        if exclude_list is not None:
+            excluded = {ln.strip() for ln in exclude_list.read_text().splitlines() if ln.strip()}
+            names = [n for n in names if n not in excluded]
+        if len(names) < 2:
+            fail(f"{image_dir}: training needs at least 2 images, found {len(names)}")
+        config = TrainConfig(
+            model=model,
+            stage1_steps=stage1_steps,
+            stage2_steps=stage2_steps,
+            batch_size=batch_size,
+            seed=seed,
+            val_every=val_every,
+            checkpoint_every=checkpoint_every,
+            sample=SampleConfig(width=width, height=height, num_points=num_points),
+        )
+        trainer = Trainer(
+            config,
+            [image_dir / n for n in names],
+            run_dir or Path("runs") / model,
+            resolve_device(device),
+            val_dir=val_dir,
+            stage1_from=stage1_from,
+            progress=not quiet,
+        )
+        result = trainer.train(output, resume=resume)
+    except (ImageError, ValueError) as e:
+        fail(str(e))
+    logger.info(
+        "wrote %s (sha256 %s); validation %s",
+        output,
+        result["sha256"],
+        result["validation_mean_pck5"],
+    )

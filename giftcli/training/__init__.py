@@ -1,0 +1,1 @@
+"""Training of the GIFT, GIFT-R and VCNN descriptors (``gift train``)."""

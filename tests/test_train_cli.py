@@ -1,0 +1,120 @@
+"""``gift train`` end to end on tiny images: weights, manifest, provenance, kill + resume."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from conftest import make_texture
+
+from giftcli.cli import cli
+from giftcli.weights import load_model
+
+TINY = ["--width", "96", "--height", "72", "--num-points", "16", "--batch-size", "1", "-q"]
+
+
+@pytest.fixture(scope="module")
+def train_images(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("train_images")
+    for i in range(3):
+        cv2.imwrite(str(root / f"img{i}.png"), make_texture(120, 160, seed=10 + i)[:, :, ::-1])
+    (root / "held_out.png").write_bytes((root / "img0.png").read_bytes())
+    return root
+
+
+def _train(args: list[str]) -> None:
+    result = CliRunner().invoke(cli, ["train", *args, *TINY], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+
+
+@pytest.mark.parametrize("model", ["gift", "vcnn"])
+def test_train_writes_loadable_weights_and_provenance(train_images, tmp_path, model) -> None:
+    (tmp_path / "exclude.txt").write_text("held_out.png\n")
+    out = tmp_path / "w" / f"{model}.pt"
+    _train(
+        [
+            str(train_images),
+            "-o",
+            str(out),
+            "--model",
+            model,
+            "--run-dir",
+            str(tmp_path / "run"),
+            "--stage1-steps",
+            "2",
+            "--stage2-steps",
+            "2",
+            "--exclude-list",
+            str(tmp_path / "exclude.txt"),
+        ]
+    )
+    loaded, sha = load_model(model, "cpu", out.parent)
+    manifest = json.loads((out.parent / "manifest.json").read_text())
+    assert manifest[model]["sha256"] == sha
+    assert manifest[model]["trained"]["num_images"] == 3
+    info = json.loads(out.with_suffix(".train.json").read_text())
+    assert not any("held_out" in p for p in info["data_list"])
+    assert (tmp_path / "run" / "config.json").is_file()
+    log = (tmp_path / "run" / "log.csv").read_text().splitlines()
+    assert len(log) == 1 + 4  # header + 2 + 2 steps (vcnn: 4 steps of one stage)
+    rng = np.random.default_rng(0)
+    img = make_texture(72, 96, seed=1)
+    desc = loaded.describe(img, rng.uniform(5, 60, (10, 2)))
+    np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
+
+
+def test_train_killed_and_resumed_gives_the_same_weights(train_images, tmp_path) -> None:
+    common = [
+        str(train_images),
+        "--model",
+        "gift",
+        "--stage1-steps",
+        "6",
+        "--stage2-steps",
+        "2",
+        "--checkpoint-every",
+        "1",
+    ]
+    straight = tmp_path / "a" / "gift.pt"
+    _train([*common, "-o", str(straight), "--run-dir", str(tmp_path / "run_a")])
+
+    resumed = tmp_path / "b" / "gift.pt"
+    run_b = tmp_path / "run_b"
+    cmd = [
+        sys.executable,
+        "-m",
+        "giftcli",
+        "train",
+        *common,
+        "-o",
+        str(resumed),
+        "--run-dir",
+        str(run_b),
+        *TINY,
+    ]
+    proc = subprocess.Popen(cmd)
+    log = run_b / "log.csv"
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if log.exists() and len(log.read_text().splitlines()) >= 4:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not resumed.exists(), "the run finished before it was killed"
+    _train([*common, "-o", str(resumed), "--run-dir", str(run_b), "--resume"])
+    sha = {
+        p: json.loads((p.parent / "manifest.json").read_text())["gift"]["sha256"]
+        for p in (straight, resumed)
+    }
+    assert sha[straight] == sha[resumed]
+    steps = [line.split(",")[:2] for line in log.read_text().splitlines()[1:]]
+    assert steps == [["stage1", str(i)] for i in range(1, 7)] + [["stage2", "1"], ["stage2", "2"]]

@@ -1,0 +1,146 @@
+"""Training building blocks: homographies, offsets, mining, loss, schedules, samples."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from giftcli.synthetic import project_points
+from giftcli.training.homography_modes import (
+    AUTHORS_MODES,
+    MotionMode,
+    local_scale_rotation,
+    sample_homography,
+)
+from giftcli.training.samples import ImagePool, SampleConfig, make_sample
+from giftcli.training.schedule import exclusion_radius, learning_rate
+from giftcli.training.triplet_loss import exclusion_mask, mine_last_violator, triplet_loss
+
+
+def test_authors_mode_probabilities_sum_to_one() -> None:
+    assert sum(m.probability for m in AUTHORS_MODES) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_sampled_homography_maps_the_quad_onto_the_image(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    H, mode = sample_homography(320, 240, rng)
+    assert mode in {m.name for m in AUTHORS_MODES}
+    assert np.isfinite(H).all() and abs(np.linalg.det(H)) > 1e-8
+    # image 1's centre comes from somewhere near image 0 (no wild warps)
+    centre0 = project_points(np.linalg.inv(H), np.array([[160.0, 120.0]]))[0]
+    assert np.all(np.abs(centre0 - [160, 120]) < 320)
+
+
+def test_rotation_only_mode_gives_uniform_rotations_up_to_60_degrees() -> None:
+    mode = (MotionMode("rot", 1.0, log2_scale=0.0, rotation_deg=60.0, rotation_uniform=True),)
+    angles = []
+    for seed in range(200):
+        H, _ = sample_homography(320, 240, np.random.default_rng(seed), mode)
+        scale, angle = local_scale_rotation(H, np.array([[160.0, 120.0]]))
+        assert scale[0] == pytest.approx(1.0, abs=1e-6)
+        angles.append(angle[0])
+    angles = np.abs(angles)
+    assert angles.max() <= 60.0 + 1e-6 and angles.max() > 50.0
+    assert 20 < np.median(angles) < 40  # uniform on [0, 60]: median 30
+
+
+@pytest.mark.parametrize("scale,angle", [(1.0, 0.0), (0.5, 90.0), (2.0, -45.0), (0.7, 30.0)])
+def test_local_scale_rotation_of_a_similarity(scale: float, angle: float) -> None:
+    t = np.deg2rad(angle)
+    H = np.eye(3)
+    H[:2, :2] = scale * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    H[:2, 2] = [13.0, -7.0]
+    s, a = local_scale_rotation(H, np.array([[5.0, 9.0], [100.0, 40.0]]))
+    np.testing.assert_allclose(s, scale, rtol=1e-9)
+    np.testing.assert_allclose(a, angle, atol=1e-9)
+
+
+def test_local_scale_of_a_perspective_map_matches_finite_differences() -> None:
+    H = np.array([[1.1, 0.2, 5.0], [-0.1, 0.9, 3.0], [1e-3, -5e-4, 1.0]])
+    p = np.array([[60.0, 80.0]])
+    eps = 1e-4
+    jac = np.stack(
+        [
+            (project_points(H, p + [eps, 0]) - project_points(H, p - [eps, 0]))[0] / (2 * eps),
+            (project_points(H, p + [0, eps]) - project_points(H, p - [0, eps]))[0] / (2 * eps),
+        ],
+        1,
+    )
+    s, _ = local_scale_rotation(H, p)
+    assert s[0] == pytest.approx(np.sqrt(abs(np.linalg.det(jac))), rel=1e-6)
+
+
+def test_mining_picks_the_last_violator_outside_the_exclusion_zone() -> None:
+    d_pos2 = torch.tensor([0.2, 0.2, 0.2])
+    d_neg2 = torch.tensor(
+        [
+            [0.1, 0.3, 2.0, 0.5],  # violators (< 0.7): 0, 1, 3 -> last is 3
+            [0.1, 0.3, 2.0, 0.5],  # same, but 3 excluded -> 1
+            [2.0, 2.0, 2.0, 2.0],  # no violator -> inactive
+        ]
+    )
+    excluded = torch.tensor([[False] * 4, [False, False, False, True], [False] * 4])
+    index, active = mine_last_violator(d_pos2, d_neg2, excluded, margin=0.5)
+    assert index.tolist()[:2] == [3, 1]
+    assert active.tolist() == [True, True, False]
+
+
+def test_exclusion_mask_is_a_disc_in_raster_order() -> None:
+    mask = exclusion_mask(torch.tensor([[2.0, 1.0]]), (3, 5), radius_cells=1.01)
+    grid = mask.reshape(3, 5)
+    expected = torch.zeros(3, 5, dtype=torch.bool)
+    expected[1, 2] = expected[0, 2] = expected[2, 2] = expected[1, 1] = expected[1, 3] = True
+    assert torch.equal(grid, expected)
+
+
+def test_triplet_loss_averages_over_nonzero_terms_only() -> None:
+    d_pos2 = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    d_neg2 = torch.tensor([2.0, 1.0, 0.25, 0.0])
+    active = torch.tensor([True, True, True, False])
+    loss, nonzero = triplet_loss(d_pos2, d_neg2, active, margin=0.5)
+    # terms: 0 (satisfied), 0.5, 0.25, inactive -> (0.5 + 0.25) / (2 + 1)
+    assert nonzero == 2
+    assert loss.item() == pytest.approx(0.75 / 3)
+
+
+def test_schedules_follow_the_reference_shape() -> None:
+    total = 20000
+    assert learning_rate(0, total) == pytest.approx(1e-4)
+    assert learning_rate(1000, total) == pytest.approx(5e-4)
+    assert learning_rate(3000, total) == pytest.approx(1e-3)
+    assert learning_rate(total, total) == pytest.approx(1e-4)
+    lrs = [learning_rate(s, total) for s in range(5000, total, 500)]
+    assert all(a >= b for a, b in zip(lrs, lrs[1:], strict=False))
+    assert exclusion_radius(0, total) == pytest.approx(2.0)
+    assert exclusion_radius(2000, total) == pytest.approx(1.5)
+    assert exclusion_radius(4000, total) == pytest.approx(1.0)
+    assert exclusion_radius(total, total) == pytest.approx(1.0)
+
+
+def test_sample_correspondences_follow_the_homography(tmp_path, texture) -> None:
+    import cv2
+
+    paths = []
+    for i in range(2):
+        p = tmp_path / f"{i}.png"
+        cv2.imwrite(str(p), np.roll(texture, 37 * i, axis=1)[:, :, ::-1])
+        paths.append(p)
+    cfg = SampleConfig(width=160, height=120, num_points=64, label_noise_px=3.0, grid_interval=8)
+    pool = ImagePool(paths, max_side=320)
+    sample = make_sample(pool, 0, cfg, np.random.default_rng(3), 0.5)
+    assert sample is not None
+    assert sample.image0.shape == sample.image1.shape == (120, 160, 3)
+    err = np.abs(project_points(sample.H_0to1, sample.points0) - sample.points1)
+    assert err.max() <= 3.0 + 1e-9 and err.mean() > 0.1  # truncated label noise
+    e = cfg.edge
+    assert (sample.points0 > e).all() and (sample.points0[:, 0] < 160 - e).all()
+    assert (sample.points0[:, 1] < 120 - e).all()
+    rows, cols = sample.grid_shape
+    assert sample.grid1.shape == (rows * cols, 2)
+    np.testing.assert_allclose(np.diff(sample.grid1[:cols, 0]), 8)  # raster order, row 0 first
+    assert np.all(sample.grid1[:cols, 1] == sample.grid1[0, 1])
+    scale, angle = local_scale_rotation(sample.H_0to1, sample.points0)
+    np.testing.assert_array_equal(sample.scale_offset, np.rint(np.log(scale) / np.log(0.5)))
+    np.testing.assert_array_equal(sample.rotation_offset, np.rint(angle / 45))
