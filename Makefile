@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-slow lint format demo bench data clean
+.PHONY: install test test-slow lint format demo bench data train clean
 
 install: $(STAMP)
 
@@ -49,3 +49,17 @@ data/.stamp:
 	cd data/debs && apt-get download $(WALLPAPER_PKGS)
 	for f in data/debs/*.deb; do dpkg -x "$$f" data/wallpapers; done
 	touch $@
+
+# The shipped weights: `make train` (CPU recipe, about 2 h per model on 2 cores; see
+# docs/model.md). Interrupted runs resume from their checkpoints in runs/.
+TRAIN_FLAGS ?= --stage1-steps 1000 --stage2-steps 1000 --batch-size 2 --width 320 --height 240 \
+	--num-points 256 --val-every 200
+TRAIN = $(BIN)/gift train data/wallpapers --image-list data/train_images.txt \
+	--val-dir results/train_val $(TRAIN_FLAGS) --resume
+
+train: install data
+	$(BIN)/python benchmarks/prepare_training.py
+	$(TRAIN) --model gift -o weights/gift.pt --run-dir runs/gift
+	$(TRAIN) --model gift-r -o weights/gift-r.pt --run-dir runs/gift-r \
+		--stage1-from runs/gift/stage1-extractor.pt
+	$(TRAIN) --model vcnn -o weights/vcnn.pt --run-dir runs/vcnn

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 
 import cv2
@@ -11,6 +12,12 @@ import torch
 
 from giftcli.models import build_model
 from giftcli.weights import ARCHITECTURES, register_weights
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # The tests run many small tensor ops: with two OpenMP workers spinning on a busy
+    # 2-core machine they run ~10x slower than on one thread.
+    torch.set_num_threads(1)
 
 
 def make_texture(height: int = 240, width: int = 320, seed: int = 0) -> np.ndarray:
@@ -33,6 +40,70 @@ def make_texture(height: int = 240, width: int = 320, seed: int = 0) -> np.ndarr
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
+def blob_image(
+    points: np.ndarray, size: tuple[int, int] = (480, 360), sigma: float = 2.5
+) -> np.ndarray:
+    """Black RGB image with a Gaussian blob centred (sub-pixel) at each point."""
+    w, h = size
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    img = np.zeros((h, w))
+    for x, y in points:
+        img += np.exp(-((xs - x) ** 2 + (ys - y) ** 2) / (2 * sigma**2))
+    img = np.clip(img * 250, 0, 255).astype(np.uint8)
+    return np.repeat(img[..., None], 3, axis=2)
+
+
+def centroid_near(image: np.ndarray, xy: np.ndarray, radius: int = 8) -> np.ndarray:
+    """Intensity centroid of the window of ``image`` around ``xy``."""
+    gray = image[..., 0].astype(np.float64)
+    x0, y0 = np.round(xy).astype(int)
+    win = gray[y0 - radius : y0 + radius + 1, x0 - radius : x0 + radius + 1]
+    ys, xs = np.mgrid[y0 - radius : y0 + radius + 1, x0 - radius : x0 + radius + 1]
+    return np.array([(win * xs).sum(), (win * ys).sum()]) / win.sum()
+
+
+def write_image(path: Path, image: np.ndarray) -> Path:
+    """Write an (H, W, 3) RGB uint8 image (format from the suffix), creating folders."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"cv2 could not write {path}")
+    return path
+
+
+def png_header(width: int, height: int) -> bytes:
+    """A valid PNG (signature, IHDR, one tiny IDAT, IEND) that claims ``width x height``:
+    a decompression bomb as far as any header-trusting reader goes."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        body = kind + data
+        return len(data).to_bytes(4, "big") + body + zlib.crc32(body).to_bytes(4, "big")
+
+    ihdr = width.to_bytes(4, "big") + height.to_bytes(4, "big") + bytes([8, 2, 0, 0, 0])
+    idat = zlib.compress(b"\0" * 4096, 9)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+
+
+def write_bad_images(folder: Path) -> dict[str, str]:
+    """Write one file of each kind of bad input into ``folder``.
+
+    Returns:
+        ``{name: what the error message must say}``.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    image = make_texture(48, 64, seed=9)
+    jpg, png = (cv2.imencode(ext, image)[1].tobytes() for ext in (".jpg", ".png"))
+    files = {
+        "truncated.jpg": (jpg[: len(jpg) // 2], "truncated JPEG"),
+        "truncated.png": (png[: len(png) // 2], "not a readable image"),
+        "notes.png": (b"these are not pixels\n", "not a readable image"),
+        "empty.jpg": (b"", "not a readable image"),
+        "bomb.png": (png_header(100_000, 100_000), "100000x100000 pixels exceeds"),
+    }
+    for name, (data, _) in files.items():
+        (folder / name).write_bytes(data)
+    return {name: message for name, (_, message) in files.items()}
+
+
 @pytest.fixture(scope="session")
 def random_weights_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A weights folder with seeded random gift, gift-r and vcnn models in its manifest."""
@@ -51,3 +122,43 @@ def random_weights_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture
 def texture() -> np.ndarray:
     return make_texture()
+
+
+@pytest.fixture(scope="session")
+def posed_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A posed sequence: 5 rendered 320x240 views of textured planes (``images/*.png``)
+    with their exact cameras as a COLMAP text model (``sparse/``)."""
+    from giftcli.plane_scene import orbit_cameras, render_view, room_corner_quads
+    from giftcli.pose_gt import write_colmap_model
+
+    root = tmp_path_factory.mktemp("scene") / "planes"
+    (root / "images").mkdir(parents=True)
+    quads = room_corner_quads([make_texture(240, 320, seed) for seed in (11, 12, 13, 14)])
+    cameras = orbit_cameras(5, 320, 240, 260.0, max_roll_deg=15.0)
+    for camera in cameras:
+        view = cv2.cvtColor(render_view(quads, camera), cv2.COLOR_RGB2BGR)
+        cv2.imwrite(str(root / "images" / camera.name), view)
+    write_colmap_model(root / "sparse", cameras)
+    return root
+
+
+@pytest.fixture(scope="session")
+def scene_matches(posed_scene: Path, tmp_path_factory: pytest.TempPathFactory):
+    """``(features.h5, matches.h5)``: DoG+SIFT features and exhaustive mutual-NN matches
+    of :func:`posed_scene` (read-only for tests: copy before modifying)."""
+    from giftcli.descriptors import make_descriptor
+    from giftcli.detectors import make_detector
+    from giftcli.extraction import H5FeatureSink, extract_features, provenance
+    from giftcli.match_features import H5FeatureSource, H5MatchSink, match_pairs, match_provenance
+    from giftcli.matching import MatchConfig
+    from giftcli.pairs import pairs_exhaustive
+
+    out = tmp_path_factory.mktemp("scene_matches")
+    detector, descriptor = make_detector("dog", max_keypoints=800), make_descriptor("sift")
+    features, matches = out / "features.h5", out / "matches.h5"
+    sink = H5FeatureSink(features, provenance(detector, descriptor, None))
+    extract_features(posed_scene / "images", sink, detector, descriptor)
+    source = H5FeatureSource(features)
+    sink = H5MatchSink(matches, match_provenance(source.attrs, MatchConfig()))
+    match_pairs(source, pairs_exhaustive(source.names()), [sink])
+    return features, matches

@@ -46,8 +46,8 @@ from .common import device_option, fail, logger, quiet_option, setup_logging
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
     help="reuse a trained stage-1 extractor (runs/gift/stage1-extractor.pt)",
 )
-@click.option("--stage1-steps", type=click.IntRange(min=0), default=1200, show_default=True)
-@click.option("--stage2-steps", type=click.IntRange(min=0), default=1200, show_default=True)
+@click.option("--stage1-steps", type=click.IntRange(min=0), default=1000, show_default=True)
+@click.option("--stage2-steps", type=click.IntRange(min=0), default=1000, show_default=True)
 @click.option("--batch-size", type=click.IntRange(min=1), default=2, show_default=True)
 @click.option(
     "--width",
@@ -63,6 +63,12 @@ from .common import device_option, fail, logger, quiet_option, setup_logging
     default=256,
     show_default=True,
     help="correspondences per pair (the authors used 512)",
+)
+@click.option(
+    "--grid-interval",
+    type=click.IntRange(min=2),
+    help="negative-candidate grid spacing in px [default: 16 * width / 640, the "
+    "authors' 16 px at 640]",
 )
 @click.option("--val-every", type=click.IntRange(min=1), default=200, show_default=True)
 @click.option("--checkpoint-every", type=click.IntRange(min=1), default=25, show_default=True)
@@ -85,6 +91,7 @@ def train(
     width: int,
     height: int,
     num_points: int,
+    grid_interval: int | None,
     val_every: int,
     checkpoint_every: int,
     seed: int,
@@ -114,7 +121,12 @@ def train(
             seed=seed,
             val_every=val_every,
             checkpoint_every=checkpoint_every,
-            sample=SampleConfig(width=width, height=height, num_points=num_points),
+            sample=SampleConfig(
+                width=width,
+                height=height,
+                num_points=num_points,
+                grid_interval=grid_interval or max(2, round(16 * width / 640)),
+            ),
         )
         trainer = Trainer(
             config,

@@ -52,8 +52,8 @@ class TrainConfig:
     """Everything that defines a training run (written next to the weights)."""
 
     model: str = "gift"
-    stage1_steps: int = 1200
-    stage2_steps: int = 1200
+    stage1_steps: int = 1000
+    stage2_steps: int = 1000
     batch_size: int = 2
     lr_max: float = 1e-3
     lr_min: float = 1e-4

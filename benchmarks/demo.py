@@ -1,0 +1,150 @@
+"""``make demo``: the whole pipeline on the bundled posed scene, GIFT next to SIFT.
+
+For each descriptor: extract (DoG keypoints), exhaustive pairs, mutual-NN matching,
+import into a COLMAP database with the known intrinsics, incremental mapping, and
+relative-pose evaluation against the ground truth. Prints one table with a column
+per descriptor and writes a match picture (inliers green, outliers red). Everything
+goes to ``results/demo/`` (replaced on each run).
+
+GIFT needs trained weights (the shipped ones, or ``--weights DIR``); without them the
+SIFT column is still computed and the demo exits with status 1, saying why.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shutil
+import sys
+from pathlib import Path
+
+from giftcli.colmap_db import import_colmap
+from giftcli.descriptors import make_descriptor
+from giftcli.detectors import make_detector
+from giftcli.h5io import read_features
+from giftcli.images import read_image
+from giftcli.match_features import (
+    H5FeatureSource,
+    H5MatchSink,
+    match_pairs,
+    match_provenance,
+    read_pair_matches,
+    validate_match_input,
+)
+from giftcli.matching import MatchConfig
+from giftcli.pairs import pairs_exhaustive, write_pairs
+from giftcli.pose_eval import TABLE_ROWS, Extractor, evaluate_dataset, format_table
+from giftcli.pose_gt import load_ground_truth
+from giftcli.reconstruction import ReconstructionError, reconstruct
+from giftcli.relative_pose import estimate_relative_pose
+from giftcli.viz import draw_matches, write_png
+from giftcli.weights import WeightsError
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENE = Path(__file__).resolve().parent / "demo_scene"
+DESCRIPTORS = ("sift", "gift")
+MAX_KEYPOINTS = 2048
+PICTURE_PAIR = ("view01.jpg", "view05.jpg")
+MODEL_ROWS = (
+    ("verified pairs (COLMAP)", "verified_pairs", "{:.0f}"),
+    ("images registered", "registered", "{}"),
+    ("3D points", "points", "{:.0f}"),
+)
+
+
+def write_intrinsics(path: Path, cameras: dict) -> None:
+    """The ground-truth cameras in the ``--intrinsics`` format of ``gift import-colmap``."""
+    lines = [
+        f"{c.name} {c.model} {c.width} {c.height} {' '.join(f'{p:.6f}' for p in c.params)}"
+        for c in cameras.values()
+    ]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def run_descriptor(name: str, out: Path, weights: Path | None) -> dict:
+    """The pipeline for one descriptor; returns its pose summary plus model numbers."""
+    image_dir, cameras = load_ground_truth(SCENE)
+    out.mkdir(parents=True)
+    extractor = Extractor(
+        make_detector("dog", max_keypoints=MAX_KEYPOINTS), make_descriptor(name, "cpu", weights)
+    )
+    names = sorted(cameras)
+    (out / "images.txt").write_text("".join(f"{n}\n" for n in names))
+    features = out / "features.h5"
+    extractor.run(image_dir, features, out / "images.txt", progress=False)
+
+    pairs = pairs_exhaustive(names)
+    write_pairs(out / "pairs.txt", pairs)
+    source = H5FeatureSource(features)
+    validate_match_input(source, pairs, str(out / "pairs.txt"), name)
+    matches = out / "matches.h5"
+    config = MatchConfig()
+    match_pairs(source, pairs, [H5MatchSink(matches, match_provenance(source.attrs, config))])
+
+    write_intrinsics(out / "intrinsics.txt", cameras)
+    database = out / "database.db"
+    imported = import_colmap(
+        features, matches, database, image_dir, intrinsics=out / "intrinsics.txt"
+    )
+    try:
+        model = reconstruct(database, image_dir, out / "model", num_threads=2)
+        registered, points = f"{model.num_registered}/{model.num_images}", model.num_points3D
+    except ReconstructionError as e:
+        logging.getLogger("giftcli").warning("%s: %s", name, e)
+        registered, points = f"0/{len(names)}", 0
+
+    _, summaries = evaluate_dataset(
+        SCENE, out / "pose", None, config, features=features, matches=matches
+    )
+    draw_pair(features, matches, cameras, image_dir, out.parent / f"matches-{name}.png")
+    return {
+        **summaries[SCENE.name],
+        "verified_pairs": imported.num_verified_pairs,
+        "registered": registered,
+        "points": points,
+    }
+
+
+def draw_pair(features: Path, matches: Path, cameras: dict, image_dir: Path, path: Path) -> None:
+    """Match picture of :data:`PICTURE_PAIR`, inliers of the essential-matrix estimate green."""
+    n0, n1 = PICTURE_PAIR
+    k0, k1 = read_features(features, n0).keypoints, read_features(features, n1).keypoints
+    idx, _ = read_pair_matches(matches, n0, n1, (len(k0), len(k1)))
+    p0, p1 = k0[idx[:, 0]], k1[idx[:, 1]]
+    pose = estimate_relative_pose(p0, p1, cameras[n0].to_pycolmap(), cameras[n1].to_pycolmap())
+    picture = draw_matches(
+        read_image(image_dir / n0), read_image(image_dir / n1), p0, p1, pose.inlier_mask, 300
+    )
+    write_png(path, picture)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--weights", type=Path, help="weights folder with a manifest.json")
+    parser.add_argument("--output", type=Path, default=ROOT / "results" / "demo")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.WARNING, format="demo: %(message)s")
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 2
+    shutil.rmtree(args.output, ignore_errors=True)
+    columns, missing = {}, {}
+    for name in DESCRIPTORS:
+        try:
+            columns[name] = run_descriptor(name, args.output / name, args.weights)
+        except WeightsError as e:
+            missing[name] = str(e)
+    print(f"Relative pose on {SCENE.relative_to(ROOT)} (28 pairs, DoG {MAX_KEYPOINTS} keypoints,")
+    print("mutual NN, pycolmap essential matrix at 1 px; errors in degrees)\n")
+    print(format_table(columns, TABLE_ROWS + MODEL_ROWS))
+    print(
+        f"\nmatch pictures ({PICTURE_PAIR[0]}, {PICTURE_PAIR[1]}): "
+        + ", ".join(str(args.output / f"matches-{n}.png") for n in columns)
+    )
+    for name, why in missing.items():
+        print(f"\n{name}: not run: {why}", file=sys.stderr)
+    return 1 if missing else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,140 @@
+"""The pipeline commands end to end on the rendered posed scene, and their one-line
+failures on bad input (non-zero exit, nothing already written lost)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import pycolmap
+import pytest
+from click.testing import CliRunner
+
+from giftcli.cli import cli
+from giftcli.h5io import read_attrs, read_matches
+
+COMMANDS = ["pairs", "match", "import-colmap", "reconstruct", "pose-eval", "viz"]
+
+
+def gift(*args: str, ok: bool = True):
+    result = CliRunner().invoke(cli, [str(a) for a in args], prog_name="gift")
+    if ok:
+        assert result.exit_code == 0, result.output + repr(result.exception)
+    else:
+        assert result.exit_code == 1, result.output + repr(result.exception)
+        assert result.exception is None or isinstance(result.exception, SystemExit)
+        assert "Traceback" not in result.output
+    return result
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_help(command):
+    assert "Usage: gift " + command in gift(command, "--help").output
+
+
+def test_from_images_to_a_model_and_pose_errors(posed_scene, tmp_path):
+    images = posed_scene / "images"
+    feats, pairs, matches = tmp_path / "feats.h5", tmp_path / "pairs.txt", tmp_path / "m.h5"
+    gift("extract", images, "-o", feats, "--descriptor", "sift", "--max-keypoints", "600", "-q")
+    gift("pairs", feats, "-o", pairs, "--sequential", "2")
+    assert len(pairs.read_text().splitlines()) == 4 + 3
+    gift("match", feats, "--pairs", pairs, "-o", matches, "--descriptor", "sift", "-q")
+    idx, _ = read_matches(matches, "view01.png", "view02.png")
+    assert len(idx) > 100 and read_attrs(matches)["descriptor"] == "sift"
+    rerun = gift("match", feats, "--pairs", pairs, "-o", matches)
+    assert "matched 0 pair(s)" in rerun.output and "skipped 7 already done" in rerun.output
+
+    db, model = tmp_path / "db.db", tmp_path / "model"
+    result = gift(
+        "import-colmap", feats, matches, "--database", db, "--image-dir", images,
+        "--single-camera", "--reconstruct", model,
+    )  # fmt: skip
+    assert "7 verified pairs" in result.output and "5 of 5 images registered" in result.output
+    assert pycolmap.Reconstruction(str(model)).num_reg_images() == 5
+    text_model = tmp_path / "text"
+    gift("reconstruct", db, "--image-dir", images, "-o", text_model, "--text", "-q")
+    assert (text_model / "images.txt").is_file()
+
+    out = tmp_path / "pose"
+    table = gift("pose-eval", posed_scene, "-o", out, "--features", feats, "--matches", matches,
+                 "--pairs", pairs).output  # fmt: skip
+    assert "mean rotation error (deg)" in table and "planes" in table
+    doc = json.loads((out / "pose_summary.json").read_text())
+    assert doc["summaries"]["planes"]["num_pairs"] == 7
+    assert doc["summaries"]["planes"]["mean_err_R_deg"] < 1.0
+    assert len((out / "pose_pairs.csv").read_text().splitlines()) == 8
+
+    picture = tmp_path / "m.png"
+    result = gift("viz", "matches", images, feats, matches, "view01.png", "view02.png", "-o",
+                  picture)  # fmt: skip
+    assert "inliers" in result.output
+    assert cv2.imread(str(picture)).shape == (240, 320 + 10 + 320, 3)
+    gift("viz", "keypoints", images, feats, "view00.png", "-o", tmp_path / "k.png")
+    assert cv2.imread(str(tmp_path / "k.png")).shape == (240, 320, 3)
+
+
+def test_pose_eval_extracts_and_matches_itself(posed_scene, random_weights_dir, tmp_path):
+    out = tmp_path / "pose"
+    args = ["pose-eval", posed_scene, "-o", out, "--weights", random_weights_dir,
+            "--max-keypoints", "150", "--pairs", "consecutive", "-q"]  # fmt: skip
+    table = gift(*args).output
+    assert "planes" in table
+    assert (out / "features-gift.h5").is_file() and (out / "matches-gift.h5").is_file()
+    assert read_attrs(out / "features-gift.h5")["descriptor"] == "gift"
+    doc = json.loads((out / "pose_summary.json").read_text())
+    assert doc["summaries"]["planes"]["num_pairs"] == 4 and doc["settings"]["descriptor"] == "gift"
+    gift(*args)  # a rerun reuses the features and matches
+    other = [a if a != "150" else "100" for a in args]
+    result = gift(*other, ok=False)
+    assert "detector_config" in result.output and "--overwrite" in result.output
+
+
+def test_extract_and_match_inside_a_colmap_database(posed_scene, random_weights_dir, tmp_path):
+    images, db = posed_scene / "images", tmp_path / "db.db"
+    gift("extract", images, "--colmap-db", db, "--weights", random_weights_dir,
+         "--max-keypoints", "200", "-q")  # fmt: skip
+    result = gift("match", "--colmap-db", db, "-o", tmp_path / "m.h5", "--descriptor", "gift")
+    assert "matched 10 pair(s)" in result.output
+    with pycolmap.Database.open(str(db)) as database:
+        assert database.num_matched_image_pairs() == 10
+    again = gift("match", "--colmap-db", db)
+    assert "skipped 10 already done" in again.output
+    wrong = gift("match", "--colmap-db", db, "--descriptor", "sift", ok=False)
+    assert "holds 'gift' descriptors, expected 'sift'" in wrong.output
+
+
+def test_bad_input_fails_in_one_line_and_keeps_outputs(posed_scene, scene_matches, tmp_path):
+    features, matches = scene_matches
+    kept = tmp_path / "m.h5"
+    shutil.copy(matches, kept)
+    before = kept.read_bytes()
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("view00.png ghost.png\nphantom.png view01.png\n")
+    result = gift("match", features, "--pairs", pairs, "-o", kept, ok=False)
+    assert "2 image(s) not in" in result.output and "ghost.png, phantom.png" in result.output
+    result = gift("match", features, "-o", kept, "--descriptor", "gift", ok=False)
+    assert "holds 'sift' descriptors, expected 'gift'" in result.output
+    result = gift("match", features, "-o", kept, "--ratio", "0.8", ok=False)
+    assert "matcher_config" in result.output and "--overwrite" in result.output
+    assert kept.read_bytes() == before
+
+    db = tmp_path / "db.db"
+    db.write_bytes(b"precious")
+    result = gift("import-colmap", features, matches, "--database", db, ok=False)
+    assert "already exists" in result.output and db.read_bytes() == b"precious"
+    gift("match", ok=False)
+    assert (
+        "would overwrite the features" in gift("match", features, "-o", features, ok=False).output
+    )
+    gift("pairs", features, "-o", pairs, "--exhaustive", "--sequential", "2", ok=False)
+    result = gift("pose-eval", posed_scene, "-o", tmp_path / "p", "--pairs", "sometimes", ok=False)
+    assert "neither all nor consecutive nor a file" in result.output
+    result = gift("pose-eval", posed_scene, "-o", tmp_path / "p", "--matches", matches, ok=False)
+    assert "--matches needs the --features" in result.output
+    result = gift("viz", "keypoints", posed_scene / "images", features, "nope.png", "-o",
+                  tmp_path / "k.png", ok=False)  # fmt: skip
+    assert "no features for image 'nope.png'" in result.output
+    result = gift("reconstruct", features, "--image-dir", posed_scene, "-o", tmp_path / "r",
+                  ok=False)  # fmt: skip
+    assert "Error:" in result.output

@@ -1,0 +1,246 @@
+"""Pose evaluation: ground-truth readers, error metrics, estimators on a rendered posed
+scene, and failures that count as 180 degrees."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+
+from giftcli.matching import MatchConfig
+from giftcli.pose_eval import (
+    FAILED_DEG,
+    PairResult,
+    evaluate_dataset,
+    evaluate_matches,
+    evaluate_pair,
+    format_table,
+    pose_auc,
+    rotation_error_deg,
+    summarize,
+    translation_error_deg,
+    write_results,
+)
+from giftcli.pose_gt import (
+    GroundTruthError,
+    load_ground_truth,
+    pinhole,
+    read_colmap_model,
+    read_strecha_camera,
+    relative_pose,
+    write_strecha_camera,
+)
+from giftcli.relative_pose import estimate_relative_pose
+
+
+def rotation(axis, degrees) -> np.ndarray:
+    import cv2
+
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    return cv2.Rodrigues(axis * np.radians(degrees))[0]
+
+
+def test_error_metrics():
+    R = rotation([1, 2, 3], 30)
+    assert rotation_error_deg(R, rotation([0, 1, 0], 7) @ R) == pytest.approx(7)
+    assert rotation_error_deg(R, R) == pytest.approx(0, abs=1e-6)
+    assert rotation_error_deg(np.eye(3), rotation([0, 0, 1], 180)) == pytest.approx(180)
+    assert translation_error_deg([1, 0, 0], [2, 0, 0]) == pytest.approx(0)
+    assert translation_error_deg([1, 0, 0], [0, 3, 0]) == pytest.approx(90)
+    assert translation_error_deg([1, 0, 0], [-1, 0, 0]) == pytest.approx(180)  # no sign folding
+    assert math.isnan(translation_error_deg([0, 0, 0], [1, 0, 0]))
+
+
+def test_pose_auc_matches_the_area_by_hand():
+    # Recall 0 -> 1/2 -> 1 at errors 0, 2, 6, joined linearly (SuperGlue's trapezoids):
+    # up to 5: 0.5 * 2 / 2 + 0.5 * 3 = 2.0; up to 10: 1.0 + 0.75 * 4 + 1.0 * 4 = 7.5.
+    assert pose_auc([2.0, 6.0], (5, 10)) == pytest.approx([2.0 / 5, 7.5 / 10])
+    assert pose_auc([0.0, 0.0]) == pytest.approx([1.0, 1.0, 1.0])
+    assert pose_auc([FAILED_DEG] * 3) == [0.0, 0.0, 0.0]
+
+
+def test_strecha_camera_files(tmp_path):
+    # The published fountain-P11 0000 camera (K, no distortion, R camera-to-world, C, W H).
+    text = """2759.48 0 1520.69
+0 2764.16 1006.81
+0 0 1
+0 0 0
+0.450927 -0.0945642 -0.887537
+-0.892535 -0.0401974 -0.449183
+0.00679989 0.994707 -0.102528
+-7.28137 -7.57667 0.204446
+3072 2048
+"""
+    path = tmp_path / "0000.png.camera"
+    path.write_text(text)
+    cam = read_strecha_camera(path)
+    R_c2w = np.array(text.split()[12:21], float).reshape(3, 3)
+    C = np.array(text.split()[21:24], float)
+    assert cam.name == "0000.png" and (cam.width, cam.height) == (3072, 2048)
+    assert cam.params == (2759.48, 2764.16, 1520.69, 1006.81)
+    np.testing.assert_allclose(cam.R, R_c2w.T)
+    # The published R is orthonormal to 6 digits only, hence the tolerance.
+    np.testing.assert_allclose(cam.center, C, atol=1e-4)
+    np.testing.assert_allclose(cam.R @ C + cam.t, 0, atol=1e-9)  # the centre maps to 0
+    # Image-down is along world z (the published data has a vertical z): row 1 of R.
+    assert cam.R[1, 2] < -0.99 or cam.R[1, 2] > 0.99
+
+    write_strecha_camera(tmp_path / "copy.png.camera", cam)
+    again = read_strecha_camera(tmp_path / "copy.png.camera")
+    np.testing.assert_allclose(again.R, cam.R, atol=1e-9)
+    np.testing.assert_allclose(again.t, cam.t, atol=1e-4)  # R^-1 != R^T at 6 digits
+    assert again.params == cam.params
+
+    path.write_text(" ".join(text.split()[:25]))
+    with pytest.raises(GroundTruthError, match=r"0000.png.camera: .* 26 numbers, this one 25"):
+        read_strecha_camera(path)
+
+
+def test_both_ground_truth_layouts_give_the_same_poses(posed_scene, tmp_path):
+    _, colmap = load_ground_truth(posed_scene)
+    strecha = tmp_path / "strecha"
+    shutil.copytree(posed_scene / "images", strecha / "images")
+    for cam in colmap.values():
+        write_strecha_camera(strecha / "images" / f"{cam.name}.camera", cam)
+    _, from_files = load_ground_truth(strecha)
+    assert sorted(from_files) == sorted(colmap)
+    for name in colmap:
+        np.testing.assert_allclose(from_files[name].R, colmap[name].R, atol=1e-9)
+        np.testing.assert_allclose(from_files[name].t, colmap[name].t, atol=1e-9)
+        np.testing.assert_allclose(from_files[name].params, colmap[name].params)
+
+    shutil.copytree(posed_scene / "sparse", strecha / "sparse")
+    with pytest.raises(GroundTruthError, match="keep one"):
+        load_ground_truth(strecha)
+    shutil.rmtree(strecha / "sparse")
+    for f in (strecha / "images").glob("*.camera"):
+        f.unlink()
+    with pytest.raises(GroundTruthError, match="no ground truth"):
+        load_ground_truth(strecha)
+
+
+def test_relative_pose_is_camera0_to_camera1():
+    R0, R1 = rotation([0, 1, 0], 10), rotation([1, 0, 1], 20)
+    t0, t1 = np.array([0.1, 0.2, 0.3]), np.array([-1.0, 0.5, 0.2])
+    K = np.diag([100.0, 100, 1])
+    c0, c1 = pinhole("a", K, R0, t0, 10, 10), pinhole("b", K, R1, t1, 10, 10)
+    R_0to1, t_0to1 = relative_pose(c0, c1)
+    X = np.array([0.3, -0.7, 5.0])
+    np.testing.assert_allclose(R_0to1 @ (R0 @ X + t0) + t_0to1, R1 @ X + t1)
+
+
+@pytest.mark.parametrize(("estimator", "max_err_R_deg"), [("pycolmap", 0.5), ("opencv", 1.5)])
+def test_small_errors_with_good_matches(posed_scene, scene_matches, estimator, max_err_R_deg):
+    features, matches = scene_matches
+    _, cameras = load_ground_truth(posed_scene)
+    pairs = [(a, b) for a in sorted(cameras) for b in sorted(cameras) if a < b]
+    results = evaluate_matches("planes", cameras, features, matches, pairs, 1.0, estimator)
+    assert len(results) == 10 and all(r.success for r in results)
+    assert max(r.err_R_deg for r in results) < max_err_R_deg  # OpenCV has no refinement
+    assert np.median([r.err_t_deg for r in results]) < 2.0
+    assert min(r.num_inliers for r in results) > 100
+    summary = summarize(results)
+    assert summary["num_failed"] == 0 and summary["frac_err_R_under_5deg"] == 1.0
+    assert summary["auc_20deg"] > 0.85
+
+
+def test_degenerate_pairs_count_as_180_degrees(posed_scene, scene_matches, tmp_path):
+    features, matches = scene_matches
+    _, cameras = load_ground_truth(posed_scene)
+    degenerate = tmp_path / "matches.h5"
+    shutil.copy(matches, degenerate)
+    with h5py.File(degenerate, "a") as f:
+        m0 = f["view00.png/view01.png/matches0"]
+        kept = np.flatnonzero(m0[()] >= 0)[:4]  # 4 matches: below the 5-point minimum
+        new = np.full(m0.shape, -1, np.int32)
+        new[kept] = m0[()][kept]
+        m0[...] = new
+        f["view00.png/view02.png/matches0"][...] = -1  # no match at all
+    pairs = [
+        ("view00.png", "view01.png"),
+        ("view00.png", "view02.png"),
+        ("view01.png", "view02.png"),
+    ]
+    results = evaluate_matches("planes", cameras, features, degenerate, pairs)
+    assert [r.num_matches for r in results[:2]] == [4, 0]
+    for r in results[:2]:
+        assert (r.success, r.err_R_deg, r.err_t_deg, r.num_inliers) == (False, 180, 180, 0)
+    assert results[2].success and results[2].err_R_deg < 0.5
+    summary = summarize(results)
+    assert summary["num_pairs"] == 3 and summary["num_failed"] == 2  # counted, not dropped
+    assert summary["frac_err_R_under_5deg"] == pytest.approx(1 / 3)
+    assert summary["mean_err_R_deg"] > 120
+    assert summary["auc_5deg"] < 1 / 3
+
+    # Garbage correspondences: the estimator fails, or its answer is scored as it is.
+    rng = np.random.default_rng(0)
+    k0, k1 = rng.uniform(0, 320, (60, 2)), rng.uniform(0, 240, (60, 2))
+    junk = evaluate_pair("planes", cameras["view00.png"], cameras["view01.png"], k0, k1)
+    assert junk.err_R_deg > 5 or not junk.success
+    failed = estimate_relative_pose(
+        k0[:4], k1[:4], cameras["view00.png"].to_pycolmap(), cameras["view01.png"].to_pycolmap()
+    )
+    assert not failed.success and failed.inlier_mask.shape == (4,)
+
+
+def test_dataset_run_writes_table_json_and_csv(posed_scene, scene_matches, tmp_path):
+    features, matches = scene_matches
+    results, summaries = evaluate_dataset(
+        posed_scene,
+        tmp_path,
+        None,
+        MatchConfig(),
+        "consecutive",
+        features=features,
+        matches=matches,
+    )
+    assert [(r.name0, r.name1) for r in results] == [
+        (f"view0{i}.png", f"view0{i + 1}.png") for i in range(4)
+    ]
+    with open(tmp_path / "pose_pairs.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 4 and float(rows[0]["err_R_deg"]) == pytest.approx(results[0].err_R_deg)
+    doc = json.loads((tmp_path / "pose_summary.json").read_text())
+    assert doc["summaries"]["planes"]["num_pairs"] == 4 and len(doc["pairs"]) == 4
+    table = format_table(summaries)
+    assert "planes" in table and "pose AUC@10 deg" in table and "100.0%" in table
+
+    bad = tmp_path / "pairs.txt"
+    bad.write_text("view00.png nothere.png\n")
+    with pytest.raises(GroundTruthError, match="without ground truth .*nothere.png"):
+        evaluate_dataset(
+            posed_scene,
+            tmp_path / "x",
+            None,
+            MatchConfig(),
+            bad,
+            features=features,
+            matches=matches,
+        )
+
+
+def test_results_keep_failures_and_nan_as_null(tmp_path):
+    results = [
+        PairResult("s", "a", "b", 3, 0, FAILED_DEG, FAILED_DEG, False),
+        PairResult("s", "a", "c", 90, 80, 1.0, math.nan, True),
+    ]
+    summaries = {"s": summarize(results)}
+    assert results[1].pose_error_deg == 1.0
+    write_results(tmp_path, results, summaries, {"note": "test"})
+    doc = json.loads((tmp_path / "pose_summary.json").read_text())
+    assert doc["pairs"][1]["err_t_deg"] is None and doc["pairs"][0]["err_R_deg"] == 180
+    assert doc["summaries"]["s"]["num_failed"] == 1
+    assert "-" in format_table({"empty": summarize([])})
+
+
+def test_colmap_model_reader_matches_the_rendered_cameras(posed_scene):
+    cameras = read_colmap_model(posed_scene / "sparse")
+    assert len(cameras) == 5
+    for cam in cameras.values():
+        np.testing.assert_allclose(cam.R @ cam.R.T, np.eye(3), atol=1e-9)
+        assert cam.model == "PINHOLE" and cam.params == (260.0, 260.0, 160.0, 120.0)
