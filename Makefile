@@ -52,8 +52,8 @@ data/.stamp:
 
 # The shipped weights: `make train` (CPU recipe, about 2 h per model on 2 cores; see
 # docs/model.md). Interrupted runs resume from their checkpoints in runs/.
-TRAIN_FLAGS ?= --stage1-steps 1000 --stage2-steps 1000 --batch-size 2 --width 320 --height 240 \
-	--num-points 256 --val-every 200
+TRAIN_FLAGS ?= --stage1-steps 600 --stage2-steps 600 --batch-size 2 --width 320 --height 240 \
+	--num-points 256 --val-every 150
 TRAIN = $(BIN)/gift train data/wallpapers --image-list data/train_images.txt \
 	--val-dir results/train_val $(TRAIN_FLAGS) --resume
 

@@ -15,6 +15,7 @@ from .descriptors import LearnedDescriptor, SIFTDescriptor
 from .detectors import DoGDetector, GridDetector, Keypoints
 from .h5io import StagedH5Writer, features_datasets
 from .images import ImageError, list_images, read_image, resize_max
+from .networks import InputTooSmallError
 from .progress import progress_bar
 
 logger = logging.getLogger("giftcli")
@@ -157,11 +158,15 @@ def extract_features(
             for name in bar:
                 try:
                     image = read_image(image_dir / name)
+                    feats = describe_image(image, detector, descriptor, max_side)
                 except ImageError as e:
                     report.failed[name] = str(e)
-                    logger.error("%s", e)
+                except InputTooSmallError as e:
+                    h, w = image.shape[:2]
+                    report.failed[name] = f"{image_dir / name}: {w}x{h} px is too small ({e})"
+                if name in report.failed:
+                    logger.error("%s", report.failed[name])
                     continue
-                feats = describe_image(image, detector, descriptor, max_side)
                 if len(feats.keypoints) == 0:
                     report.empty.append(name)
                     logger.warning("%s: no keypoints found; stored empty arrays", image_dir / name)

@@ -202,7 +202,7 @@ class StagedH5Writer:
         """Stage one group (durably; it reaches the output at the next commit)."""
         digest = hashlib.sha1(name.encode()).hexdigest()
         target = self.stage / f"{digest}.npz"
-        tmp = self.stage / f"{digest}.tmp.npz"
+        tmp = self.stage / f"{digest}.npz.tmp"  # not "*.npz": a torn write is never read
         with open(tmp, "wb") as f:
             np.savez(f, __name__=np.array(name), **datasets)
             f.flush()

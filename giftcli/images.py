@@ -95,12 +95,15 @@ def read_image(path: Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise ImageError(f"{path}: no such file")
-    size = _header_size(path)
+    try:
+        size = _header_size(path)
+        data = np.fromfile(path, np.uint8)
+    except OSError as e:  # e.g. no read permission: this image fails, not the run
+        raise ImageError(f"{path}: cannot read ({e.strerror or e})") from e
     if size is not None and size[0] * size[1] > MAX_PIXELS:
         raise ImageError(
             f"{path}: {size[0]}x{size[1]} pixels exceeds the {MAX_PIXELS:,} pixel limit"
         )
-    data = np.fromfile(path, np.uint8)
     if data[:2].tobytes() == b"\xff\xd8" and b"\xff\xd9" not in data[-4096:].tobytes():
         # libjpeg decodes a truncated file with a warning and gray fill: refuse it.
         raise ImageError(f"{path}: truncated JPEG (no end-of-image marker)")

@@ -15,6 +15,35 @@ def l2_normalize(x: torch.Tensor, dim: int = 1, eps: float = 1e-6) -> torch.Tens
     return x / x.norm(dim=dim, keepdim=True).clamp_min(eps)
 
 
+class InputTooSmallError(ValueError):
+    """An input smaller than the CNN can normalise (InstanceNorm needs 2+ cells)."""
+
+
+class InstanceNorm(nn.Module):
+    """``nn.InstanceNorm2d`` (no affine, no running statistics) for channels-last maps.
+
+    Same output and no parameters (weights saved with ``nn.InstanceNorm2d`` load
+    as they are), but it keeps the memory format, so that every conv of
+    :class:`VanillaCNN` runs channels-last, and it computes mean and variance in two
+    cascaded-sum passes: PyTorch's channels-last batch-norm kernel sums sequentially and
+    is off by up to 5e-3 on a 600x600 map. ``inplace`` (like ``nn.ReLU``'s) overwrites
+    the input when autograd is off. See docs/performance.md.
+    """
+
+    def __init__(self, eps: float = 1e-5, inplace: bool = False) -> None:
+        super().__init__()
+        self.eps = eps
+        self.inplace = inplace
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        grad = torch.is_grad_enabled()
+        mean = x.mean((2, 3), keepdim=True)
+        centred = x.sub_(mean) if self.inplace and not grad else x - mean
+        rstd = (centred.square().mean((2, 3), keepdim=True) + self.eps).rsqrt()
+        # Autograd keeps ``centred`` (for ``square``): then no in-place scaling.
+        return centred * rstd if grad else centred.mul_(rstd)
+
+
 class VanillaCNN(nn.Module):
     """Bias-free 5x5 convs with InstanceNorm and ReLU (none after the last layer).
 
@@ -25,7 +54,8 @@ class VanillaCNN(nn.Module):
 
     Shape:
         - Input: (B, 3, H, W), normalised with :func:`normalize_image`.
-        - Output: (B, C, H / stride, W / stride) with ``stride = 2 ** len(pool_after)``.
+        - Output: (B, C, H / stride, W / stride) with ``stride = 2 ** len(pool_after)``,
+          channels-last in memory.
     """
 
     def __init__(
@@ -38,7 +68,7 @@ class VanillaCNN(nn.Module):
         in_ch = 3
         for i, out_ch in enumerate(channels):
             layers.append(nn.Conv2d(in_ch, out_ch, 5, padding=2, bias=False))
-            layers.append(nn.InstanceNorm2d(out_ch))
+            layers.append(InstanceNorm(inplace=True))
             if i < len(channels) - 1:
                 layers.append(nn.ReLU(inplace=True))
             if i in pool_after:
@@ -49,11 +79,16 @@ class VanillaCNN(nn.Module):
         self.stride = 2 ** len(pool_after)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return l2_normalize(self.layers(x), dim=1)
+        h, w = x.shape[-2:]
+        if (h // self.stride) * (w // self.stride) < 2:
+            raise InputTooSmallError(
+                f"a {w}x{h} px input is too small for a CNN of stride {self.stride}"
+            )
+        return l2_normalize(self.layers(x.contiguous(memory_format=torch.channels_last)), dim=1)
 
 
 def normalize_image(images: torch.Tensor) -> torch.Tensor:
-    """uint8 RGB (B, H, W, 3) -> float (B, 3, H, W) as ``(x - 127) / 128``."""
+    """uint8 RGB (B, H, W, 3) -> float (B, 3, H, W) as ``(x - 127) / 128``, channels-last."""
     return (images.permute(0, 3, 1, 2).float() - 127.0) / 128.0
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import zlib
 from pathlib import Path
 
@@ -15,9 +16,11 @@ from giftcli.weights import ARCHITECTURES, register_weights
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    # The tests run many small tensor ops: with two OpenMP workers spinning on a busy
-    # 2-core machine they run ~10x slower than on one thread.
-    torch.set_num_threads(1)
+    # One thread, here and in the subprocesses tests start (so that both compute alike):
+    # the tests run many small tensor ops, and two OpenMP workers spinning on a busy
+    # 2-core machine make them ~10x slower.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 
 def make_texture(height: int = 240, width: int = 320, seed: int = 0) -> np.ndarray:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import sys
+from pathlib import Path
 from typing import NoReturn
 
 import click
@@ -35,3 +36,30 @@ quiet_option = click.option("-q", "--quiet", is_flag=True, help="no progress bar
 device_option = click.option(
     "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True
 )
+
+
+def load_descriptors(
+    names: list[str], device: str, weights: Path | None
+) -> tuple[list, dict[str, str]]:
+    """Build the named descriptors; those whose weights cannot be loaded are set aside.
+
+    Returns:
+        ``(descriptors, unavailable)`` with ``unavailable`` mapping a name to the
+        one-line reason (logged as a warning), so that a benchmark goes on without it.
+
+    Raises:
+        ValueError: an unknown name or device.
+    """
+    from ..descriptors import make_descriptor
+    from ..devices import resolve_device
+    from ..weights import WeightsError
+
+    resolved = resolve_device(device)
+    descriptors, unavailable = [], {}
+    for name in dict.fromkeys(names):
+        try:
+            descriptors.append(make_descriptor(name, resolved, weights))
+        except WeightsError as e:
+            unavailable[name] = str(e)
+            logger.warning("%s: not evaluated: %s", name, e)
+    return descriptors, unavailable

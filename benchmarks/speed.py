@@ -1,0 +1,175 @@
+"""Speed of GIFT on one 480x360 image with 1024 keypoints, next to its references.
+
+Run by ``make bench`` (``python benchmarks/speed.py``). In one run, medians over
+``--repeats`` runs of: the 25 group warps, the vanilla CNN over them (sampled at the
+keypoints), the same network run the authors' way (25 batch-1 passes of plain PyTorch
+modules: ``nn.InstanceNorm2d``, default NCHW layout), the group CNN, OpenCV SIFT
+detect+describe, and the machine's float32 matmul rate. The CNN's FLOPs are counted
+from its layer shapes. Weights are seeded random ones: speed does not depend on them.
+
+Timings are wall-clock on a possibly shared machine: the load average is printed with
+them. docs/performance.md records a run.
+"""
+
+from __future__ import annotations
+
+import os
+
+# Set before torch loads, as the `gift` command does (giftcli.cli.main).
+os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import argparse
+import functools
+import operator
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import torch
+from torch import nn
+
+from giftcli.detectors import DoGDetector
+from giftcli.group_features import group_features_from_warps, sample_feature_map
+from giftcli.group_sampling import GIFT_GRID, GroupWarps, warp_group
+from giftcli.images import read_image, to_gray
+from giftcli.models import build_model
+from giftcli.networks import InstanceNorm, VanillaCNN, l2_normalize, normalize_image
+from giftcli.weights import ARCHITECTURES
+
+IMAGE = Path(__file__).parent / "demo_scene" / "images" / "view00.jpg"
+SIZE = (480, 360)
+NUM_KEYPOINTS = 1024
+GOAL = 0.75
+"""The CNN stage should reach this fraction of the float32 matmul rate."""
+CPU = torch.device("cpu")
+ENV_KEYS = ("OMP_WAIT_POLICY", "THP_MEM_ALLOC_ENABLE", "OMP_NUM_THREADS")
+
+
+def timed(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
+    """(median, min) wall time in seconds of ``fn()`` after one warm-up call."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times), min(times)
+
+
+def cnn_flops(cnn: VanillaCNN, sizes: list[tuple[int, int]]) -> float:
+    """Multiply-adds x 2 of the CNN's convolutions over images of the given (h, w)."""
+    total = 0.0
+    for h, w in sizes:
+        for layer in cnn.layers:
+            if isinstance(layer, nn.Conv2d):
+                kh, kw = layer.kernel_size
+                total += 2.0 * layer.in_channels * layer.out_channels * kh * kw * h * w
+            elif isinstance(layer, nn.AvgPool2d):
+                h, w = h // 2, w // 2
+    return total
+
+
+def reference_features(cnn: VanillaCNN, warps: GroupWarps) -> torch.Tensor:
+    """The authors' way: each warp alone through plain PyTorch modules, NCHW."""
+    plain = []
+    for layer in cnn.layers:
+        if isinstance(layer, nn.Conv2d):
+            channels = layer.out_channels
+        plain.append(nn.InstanceNorm2d(channels) if isinstance(layer, InstanceNorm) else layer)
+    layers = nn.Sequential(*plain)
+    feats = []
+    for image, points in zip(warps.images, warps.points, strict=True):
+        x = normalize_image(torch.from_numpy(image[None])).contiguous()
+        fmap = l2_normalize(layers(x), dim=1)
+        pts = torch.from_numpy(points[None]).float()
+        feats.append(sample_feature_map(fmap, pts, cnn.stride)[0])
+    return torch.stack(feats, dim=2)
+
+
+def matmul_rates(repeats: int) -> dict[str, float]:
+    """Best median float32 GFLOP/s of torch.matmul and numpy.matmul over a few sizes."""
+    rates = {"torch": 0.0, "numpy": 0.0}
+    for n in (2048, 4096):
+        a, b = (torch.randn(n, n) for _ in range(2))
+        for name, operands in (("torch", (a, b)), ("numpy", (a.numpy(), b.numpy()))):
+            seconds = timed(functools.partial(operator.matmul, *operands), repeats)[0]
+            rates[name] = max(rates[name], 2.0 * n**3 / seconds / 1e9)
+    return rates
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=2, help="torch/OpenCV threads")
+    parser.add_argument("--repeats", type=int, default=7, help="timed runs per stage")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    cv2.setNumThreads(args.threads)
+    load_before = os.getloadavg()[0]
+
+    image = cv2.resize(read_image(IMAGE), SIZE, interpolation=cv2.INTER_AREA)
+    keypoints = DoGDetector(max_keypoints=NUM_KEYPOINTS).detect(image).xy
+    if len(keypoints) < NUM_KEYPOINTS:
+        raise SystemExit(f"{IMAGE}: only {len(keypoints)} DoG keypoints, {NUM_KEYPOINTS} needed")
+    torch.manual_seed(0)
+    model = build_model(ARCHITECTURES["gift"]).eval()
+    cnn = model.extractor
+    warps = warp_group(image, keypoints, GIFT_GRID)
+    flops = cnn_flops(cnn, [img.shape[:2] for img in warps.images])
+
+    with torch.no_grad():
+        feats = group_features_from_warps(cnn, warps, CPU)
+        ref = reference_features(cnn, warps).reshape(feats.shape)
+        max_diff = (feats - ref).abs().max().item()
+        rows = {
+            "warps (25, OpenCV)": timed(
+                lambda: warp_group(image, keypoints, GIFT_GRID), args.repeats
+            ),
+            "CNN, gift (same-size warps batched)": timed(
+                lambda: group_features_from_warps(cnn, warps, CPU), args.repeats
+            ),
+            "CNN, gift, 25 batch-1 passes": timed(
+                lambda: group_features_from_warps(cnn, warps, CPU, batched=False), args.repeats
+            ),
+            "CNN, naive reference (25 batch-1, NCHW)": timed(
+                lambda: reference_features(cnn, warps), args.repeats
+            ),
+            "group CNN + bilinear pooling": timed(lambda: model.embedder(feats), args.repeats),
+            "gift describe, total": timed(lambda: model.describe(image, keypoints), args.repeats),
+        }
+    sift = cv2.SIFT_create(nfeatures=NUM_KEYPOINTS)
+    gray = to_gray(image)
+    rows["OpenCV SIFT detect+describe"] = timed(
+        lambda: sift.detectAndCompute(gray, None), args.repeats
+    )
+    rates = matmul_rates(args.repeats)
+    matmul = max(rates.values())
+    load_after = os.getloadavg()[0]
+
+    print(
+        f"gift speed: {IMAGE.name} resized to {SIZE[0]}x{SIZE[1]}, {NUM_KEYPOINTS} DoG keypoints, "
+        f"{args.threads} threads, torch {torch.__version__}, median (min) of {args.repeats}"
+    )
+    env = ", ".join(f"{k}={os.environ.get(k, '')}" for k in ENV_KEYS)
+    print(f"  {env}, load average {load_before:.1f} -> {load_after:.1f}")
+    for name, (median, best) in rows.items():
+        print(f"  {name:<42} {1e3 * median:8.1f} ms  ({1e3 * best:7.1f})")
+    print(
+        f"  float32 matmul: torch {rates['torch']:.0f} GFLOP/s, numpy {rates['numpy']:.0f} GFLOP/s"
+    )
+    cnn_median, cnn_best = rows["CNN, gift (same-size warps batched)"]
+    rate, best_rate = flops / cnn_median / 1e9, flops / cnn_best / 1e9
+    ref_median = rows["CNN, naive reference (25 batch-1, NCHW)"][0]
+    print(
+        f"CNN stage: {flops / 1e9:.1f} GFLOP per image, {rate:.0f} GFLOP/s "
+        f"({best_rate:.0f} best) = {rate / matmul:.0%} of the matmul rate {matmul:.0f} GFLOP/s "
+        f"(goal {GOAL:.0%}: {'met' if rate >= GOAL * matmul else 'NOT met'}); "
+        f"{ref_median / cnn_median:.2f}x the naive reference, whose output differs by "
+        f"{max_diff:.1e} at most"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,249 @@
+"""``gift extract`` end to end: layout, coordinates, bad input, resume, kill safety."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from conftest import blob_image, make_texture, write_bad_images, write_image
+
+from giftcli import __version__, images
+from giftcli.cli import cli
+from giftcli.h5io import list_h5_names, read_attrs, read_features
+from giftcli.images import list_images, read_image
+from giftcli.weights import WEIGHTS_ENV, load_model, read_manifest
+
+GIFT = [sys.executable, "-m", "giftcli"]
+FAST = ["--max-keypoints", "40", "-q"]
+
+
+@pytest.fixture
+def weights_env(monkeypatch, random_weights_dir) -> dict[str, str]:
+    """Seeded random weights for in-process runs; the same environment for subprocesses."""
+    monkeypatch.setenv(WEIGHTS_ENV, str(random_weights_dir))
+    return {**os.environ, WEIGHTS_ENV: str(random_weights_dir)}
+
+
+@pytest.fixture
+def image_dir(tmp_path) -> Path:
+    root = tmp_path / "images"
+    write_image(root / "a.jpg", make_texture(96, 128, seed=1))
+    write_image(root / "seq/b.png", make_texture(100, 90, seed=2))
+    write_image(root / "seq/deeper/C.PNG", make_texture(64, 80, seed=3))
+    return root
+
+
+def run(*args: str | Path):
+    return CliRunner().invoke(cli, ["extract", *map(str, args)])
+
+
+def assert_valid_features(path: Path, name: str, image_size: tuple[int, int], dim: int = 128):
+    with h5py.File(path, "r") as f:
+        g = f[name]
+        n = g["keypoints"].shape[0]
+        assert (g["keypoints"].shape, g["keypoints"].dtype) == ((n, 2), np.float32)
+        assert (g["descriptors"].shape, g["descriptors"].dtype) == ((dim, n), np.float32)
+        assert (g["scores"].shape, g["scores"].dtype) == ((n,), np.float32)
+        assert g["image_size"].dtype == np.int64
+        assert tuple(g["image_size"][()]) == image_size
+    feats = read_features(path, name)
+    w, h = image_size
+    assert (feats.keypoints >= -0.5).all() and (feats.keypoints <= [w - 0.5, h - 0.5]).all()
+    np.testing.assert_allclose(np.linalg.norm(feats.descriptors, axis=1), 1.0, atol=1e-5)
+    return feats
+
+
+def test_extract_writes_hloc_layout(weights_env, random_weights_dir, image_dir, tmp_path):
+    out = tmp_path / "feats.h5"
+    result = run(image_dir, "-o", out, *FAST)
+    assert result.exit_code == 0, result.output
+    names = list_images(image_dir)
+    assert list_h5_names(out) == names == ["a.jpg", "seq/b.png", "seq/deeper/C.PNG"]
+    attrs = read_attrs(out)
+    assert attrs["gift_version"] == __version__
+    assert (attrs["detector"], attrs["descriptor"], attrs["descriptor_dim"]) == ("dog", "gift", 128)
+    assert attrs["weights_sha256"] == read_manifest(random_weights_dir)["gift"]["sha256"]
+    assert attrs["resize_max"] == 640
+    model, _ = load_model("gift", directory=random_weights_dir)
+    for name in names:
+        image = read_image(image_dir / name)
+        feats = assert_valid_features(out, name, (image.shape[1], image.shape[0]))
+        assert 0 < len(feats.keypoints) <= 40
+        # What was stored is the model's description of the stored keypoints.
+        expected = model.describe(image, feats.keypoints)
+        np.testing.assert_allclose(feats.descriptors, expected, atol=1e-5)
+
+
+def test_extract_grid_detector(weights_env, image_dir, tmp_path):
+    out = tmp_path / "feats.h5"
+    result = run(image_dir, "-o", out, "--detector", "grid", "--grid-step", "16", "-q")
+    assert result.exit_code == 0, result.output
+    assert len(assert_valid_features(out, "a.jpg", (128, 96)).keypoints) == 8 * 6
+    # SIFT needs no weights; the grid step defaults to 8.
+    out = tmp_path / "sift.h5"
+    result = run(image_dir, "-o", out, "--detector", "grid", "--descriptor", "sift", "-q")
+    assert result.exit_code == 0, result.output
+    assert len(assert_valid_features(out, "a.jpg", (128, 96)).keypoints) == 16 * 12
+    assert read_attrs(out)["weights_sha256"] == ""
+
+
+def test_resize_max_reports_original_coordinates(tmp_path):
+    rng = np.random.default_rng(0)
+    grid = np.stack(np.meshgrid(np.arange(40, 300, 60.0), np.arange(40, 220, 60.0)), -1)
+    centres = grid.reshape(-1, 2) + rng.uniform(0, 1, (15, 2))
+    write_image(tmp_path / "in/blobs.png", blob_image(centres, (320, 240), sigma=4.0))
+    common = ["--descriptor", "sift", "--max-keypoints", "1000", "-q"]
+    found = {}
+    for max_side in (0, 160):
+        out = tmp_path / f"r{max_side}.h5"
+        result = run(tmp_path / "in", "-o", out, "--resize-max", max_side, *common)
+        assert result.exit_code == 0, result.output
+        feats = read_features(out, "blobs.png")
+        np.testing.assert_array_equal(feats.image_size, [320, 240])
+        nearest = np.linalg.norm(feats.keypoints[:, None] - centres[None], axis=2).argmin(0)
+        found[max_side] = feats.keypoints[nearest]
+    # Each blob centre is found in original-image pixel-centre coordinates, at full size
+    # and at half size alike (measured error 0.035 px; a +-0.5 px slip would show).
+    assert np.linalg.norm(found[0] - centres, axis=1).max() < 0.1
+    assert np.linalg.norm(found[160] - centres, axis=1).max() < 0.1
+    assert np.linalg.norm(found[160] - found[0], axis=1).max() < 0.1
+
+
+def test_bad_inputs_fail_alone(weights_env, image_dir, tmp_path, monkeypatch):
+    out = tmp_path / "feats.h5"
+    assert run(image_dir, "-o", out, *FAST).exit_code == 0
+    before = {n: read_features(out, n) for n in list_h5_names(out)}
+    expected = write_bad_images(image_dir / "bad")
+    write_image(image_dir / "bad/tiny.png", make_texture(24, 24))
+    expected["tiny.png"] = "24x24 px is too small"
+    write_image(image_dir / "bad/locked.png", make_texture(32, 32))
+    expected["locked.png"] = r"cannot read \(Permission denied\)"
+    write_image(image_dir / "blank.png", np.full((60, 80, 3), 100, np.uint8))
+    write_image(image_dir / "new.jpg", make_texture(70, 90, seed=5))
+    real_open = open
+
+    def locked_open(file, *args, **kwargs):  # root reads anything: fake the permission
+        if Path(file).name == "locked.png":
+            raise PermissionError(13, "Permission denied", str(file))
+        return real_open(file, *args, **kwargs)
+
+    monkeypatch.setattr(images, "open", locked_open, raising=False)
+    result = run(image_dir, "-o", out, *FAST)
+    assert result.exit_code == 1
+    lines = result.stderr.splitlines()
+    for name, message in expected.items():
+        path = image_dir / "bad" / name
+        mine = [ln for ln in lines if str(path) in ln and ln.startswith("gift: error: ")]
+        assert len(mine) == 1, (name, result.stderr)
+        assert re.search(message, mine[0]), mine[0]
+    assert any("blank.png: no keypoints found" in ln for ln in lines)
+    assert lines[-1].startswith(f"Error: {len(expected)} image(s) failed: bad/")
+    # The good images are done, the blank one is stored empty, nothing earlier is lost.
+    assert list_h5_names(out) == sorted([*before, "blank.png", "new.jpg"])
+    assert_valid_features(out, "new.jpg", (90, 70))
+    blank = assert_valid_features(out, "blank.png", (80, 60))
+    assert blank.keypoints.shape == (0, 2) and blank.descriptors.shape == (0, 128)
+    for name, feats in before.items():
+        np.testing.assert_array_equal(read_features(out, name).descriptors, feats.descriptors)
+
+
+def test_empty_folder(weights_env, tmp_path):
+    (tmp_path / "empty").mkdir()
+    result = run(tmp_path / "empty", "-o", tmp_path / "f.h5")
+    assert result.exit_code == 1
+    assert result.stderr.strip() == f"Error: {tmp_path / 'empty'}: no images found " + (
+        "(looked for jpg, png, ppm, ...)"
+    )
+    assert not (tmp_path / "f.h5").exists()
+
+
+def test_no_weights_says_how_to_get_them(monkeypatch, image_dir, tmp_path):
+    monkeypatch.setenv(WEIGHTS_ENV, str(tmp_path / "no-weights"))
+    result = run(image_dir, "-o", tmp_path / "f.h5")
+    assert result.exit_code == 1
+    message = result.stderr.strip()
+    assert len(message.splitlines()) == 1 and "Traceback" not in message
+    assert "no weights for 'gift'" in message and "gift train" in message
+    assert WEIGHTS_ENV in message
+
+
+def test_rerun_skips_done_images_unless_overwrite(weights_env, image_dir, tmp_path):
+    out = tmp_path / "feats.h5"
+    assert run(image_dir, "-o", out, *FAST).exit_code == 0
+    first = read_features(out, "a.jpg")
+    result = CliRunner().invoke(
+        cli, ["extract", str(image_dir), "-o", str(out), "--max-keypoints", "40"]
+    )
+    assert result.exit_code == 0
+    assert "extracted 0 image(s), skipped 3 already done" in result.stderr
+    result = run(image_dir, "-o", out, "--max-keypoints", "10", "--overwrite", "-q")
+    assert result.exit_code == 0
+    assert len(read_features(out, "a.jpg").keypoints) == 10 < len(first.keypoints)
+    result = run(image_dir, "-o", out, "--descriptor", "sift", "--max-keypoints", "10", "-q")
+    assert result.exit_code == 1 and "was made with descriptor='gift'" in result.stderr
+
+
+def test_python_m_giftcli_help():
+    result = subprocess.run([*GIFT, "--help"], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0 and "extract" in result.stdout
+    result = subprocess.run(
+        [*GIFT, "extract", "--help"], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0 and "--resize-max" in result.stdout
+
+
+def wait_for_staged(staging: Path, count: int, proc: subprocess.Popen, timeout: float) -> int:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        staged = len(list(staging.glob("*.npz")))
+        if staged >= count:
+            return staged
+        time.sleep(0.005)
+    raise AssertionError(f"the run ended or stalled before staging {count} images")
+
+
+@pytest.mark.parametrize("existing", [False, True], ids=["fresh", "resume"])
+def test_killed_run_leaves_valid_output_and_resumes(weights_env, tmp_path, existing):
+    root = tmp_path / "images"
+    total = 24
+    for i in range(total):
+        write_image(root / f"{i:02d}.png", make_texture(64, 96, seed=i))
+    out = tmp_path / "feats.h5"
+    args = [*GIFT, "extract", str(root), "-o", str(out), *FAST]
+    if existing:  # a complete earlier run on the first 4 images
+        (tmp_path / "first.txt").write_text("\n".join(f"{i:02d}.png" for i in range(4)))
+        subprocess.run(
+            [*args, "--image-list", str(tmp_path / "first.txt")], env=weights_env, check=True
+        )
+        done_before = {n: read_features(out, n).descriptors for n in list_h5_names(out)}
+    proc = subprocess.Popen(args, env=weights_env, stderr=subprocess.PIPE)
+    try:
+        staged = wait_for_staged(out.with_name("feats.h5.staging"), 3, proc, timeout=120)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL and staged < total - (4 if existing else 0)
+    if existing:  # the earlier output is intact
+        assert list_h5_names(out) == sorted(done_before)
+        for name, desc in done_before.items():
+            np.testing.assert_array_equal(read_features(out, name).descriptors, desc)
+    elif out.exists():
+        for name in list_h5_names(out):
+            assert_valid_features(out, name, (96, 64))
+    rerun = subprocess.run(args, env=weights_env, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    assert list_h5_names(out) == [f"{i:02d}.png" for i in range(total)]
+    for name in list_h5_names(out):
+        assert len(assert_valid_features(out, name, (96, 64)).keypoints) > 0
+    assert not out.with_name("feats.h5.staging").exists()
+    assert not list(tmp_path.glob("feats.h5.tmp-*"))

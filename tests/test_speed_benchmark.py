@@ -1,0 +1,25 @@
+"""``benchmarks/speed.py`` runs and reports every stage (timings are not asserted)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).parents[1] / "benchmarks" / "speed.py"
+
+
+@pytest.mark.slow
+def test_speed_benchmark_reports_every_stage():
+    result = subprocess.run(
+        [sys.executable, str(SCRIPT), "--repeats", "1", "--threads", "1"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=True,
+    )
+    for row in ("warps (25", "CNN, gift", "naive reference", "group CNN", "OpenCV SIFT", "matmul"):
+        assert row in result.stdout
+    assert "CNN stage: 87.3 GFLOP per image" in result.stdout
