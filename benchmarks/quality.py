@@ -10,6 +10,10 @@ descriptor without weights is reported as not run and the others go on.
 
 from __future__ import annotations
 
+from giftcli.cpu_runtime import apply_cpu_runtime_defaults
+
+apply_cpu_runtime_defaults()  # before torch loads, as the `gift` command does
+
 import json
 import time
 from pathlib import Path

@@ -13,15 +13,14 @@ them. docs/performance.md records a run.
 
 from __future__ import annotations
 
-import os
+from giftcli.cpu_runtime import apply_cpu_runtime_defaults
 
-# Set before torch loads, as the `gift` command does (giftcli.cli.main).
-os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+apply_cpu_runtime_defaults()  # before torch loads, as the `gift` command does
 
 import argparse
 import functools
 import operator
+import os
 import statistics
 import time
 from collections.abc import Callable

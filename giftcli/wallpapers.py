@@ -90,7 +90,7 @@ def _is_preview(name: str) -> bool:
 def scan_wallpapers(root: Path, progress: bool = False) -> list[Wallpaper]:
     """Every usable image under ``root`` with its near-duplicate group, sorted by name.
 
-    Reads each image once (about 15 s for the four Debian packages).
+    Reads each image once (about 8 s for the four Debian packages on 2 cores).
 
     Raises:
         ImageError: ``root`` is not a directory.

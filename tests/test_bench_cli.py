@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import make_texture
+from conftest import make_texture, write_image
 
 from giftcli.cli import cli
 from giftcli.pair_sets import format_homography, load_pairs
@@ -23,9 +23,8 @@ def run(*args: str):
 @pytest.fixture
 def image_dir(tmp_path: Path) -> Path:
     folder = tmp_path / "images"
-    folder.mkdir()
     for i in range(3):
-        cv2.imwrite(str(folder / f"im{i}.png"), make_texture(150, 200, seed=20 + i))
+        write_image(folder / f"im{i}.png", make_texture(150, 200, seed=20 + i))
     return folder
 
 
@@ -104,10 +103,9 @@ def test_pck_fails_cleanly(tmp_path: Path, synthetic_set: Path) -> None:
 
 def test_dense_mode_uses_grid_keypoints(tmp_path: Path) -> None:
     folder = tmp_path / "dense" / "p"
-    folder.mkdir(parents=True)
     image = make_texture(120, 160, seed=3)
-    cv2.imwrite(str(folder / "1.png"), image)
-    cv2.imwrite(str(folder / "2.png"), image)
+    write_image(folder / "1.png", image)
+    write_image(folder / "2.png", image)
     (folder / "H_1_2").write_text(format_homography(np.eye(3)))
     out = tmp_path / "dense.json"
     result = run("bench", "pck", tmp_path / "dense", "--descriptor", "sift", "--detector", "grid",

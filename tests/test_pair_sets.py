@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import blob_image, centroid_near, make_texture
+from conftest import blob_image, centroid_near, make_texture, write_image
 
 from giftcli.images import read_image
 from giftcli.pair_sets import (
@@ -25,11 +25,6 @@ from giftcli.synthetic import project_points, scale_homography, warp_homography
 FULL = (800, 600)  # HPatches-like size, resized to 480x360 on reading
 BLOBS = np.stack(np.meshgrid(np.arange(150, 651, 100), np.arange(150, 451, 100)), -1).reshape(-1, 2)
 BLOBS = BLOBS + np.linspace(-0.4, 0.4, len(BLOBS))[:, None]  # sub-pixel positions
-
-
-def write_image(path: Path, image: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    assert cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
 
 
 def homographies() -> dict[int, np.ndarray]:

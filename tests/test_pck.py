@@ -5,10 +5,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
-from conftest import make_texture
+from conftest import make_texture, write_image
 
 from giftcli import pck as pck_module
 from giftcli.descriptors import make_descriptor
@@ -120,12 +119,6 @@ def test_nearest_neighbours_is_exact_l2(monkeypatch: pytest.MonkeyPatch, chunk: 
     np.testing.assert_array_equal(nearest_neighbours(a, b), brute)
 
 
-def write_png(path: Path, image: np.ndarray) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    assert cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-    return path
-
-
 class CountingSIFT:
     """SIFT that counts how many images it describes."""
 
@@ -142,8 +135,8 @@ class CountingSIFT:
 
 def test_evaluate_pck_end_to_end(tmp_path: Path, random_weights_dir: Path) -> None:
     """Identity pairs score 100% for SIFT and a random VCNN; a blank image is reported."""
-    textured = write_png(tmp_path / "seq" / "1.png", make_texture(240, 320, seed=7))
-    blank = write_png(tmp_path / "blank" / "1.png", np.full((240, 320, 3), 128, np.uint8))
+    textured = write_image(tmp_path / "seq" / "1.png", make_texture(240, 320, seed=7))
+    blank = write_image(tmp_path / "blank" / "1.png", np.full((240, 320, 3), 128, np.uint8))
     pairs = [
         HomographyPair("seq/1-2", "view", textured, textured, np.eye(3)),
         HomographyPair("seq/1-3", "view", textured, textured, np.eye(3)),
@@ -170,7 +163,7 @@ def test_evaluate_pck_end_to_end(tmp_path: Path, random_weights_dir: Path) -> No
 
 
 def test_split_without_scored_pairs_reports_none(tmp_path: Path) -> None:
-    blank = write_png(tmp_path / "b.png", np.full((120, 160, 3), 90, np.uint8))
+    blank = write_image(tmp_path / "b.png", np.full((120, 160, 3), 90, np.uint8))
     pairs = [HomographyPair("b/1-2", "es", blank, blank, np.eye(3))]
     report = evaluate_pck(pairs, DoGDetector(), [make_descriptor("sift")])
     report.unavailable["gift"] = "no weights"
@@ -189,7 +182,7 @@ def test_non_finite_descriptors_are_an_error(tmp_path: Path) -> None:
         def describe(self, image: np.ndarray, kps: Keypoints) -> np.ndarray:
             return np.full((len(kps), 4), np.nan, np.float32)
 
-    image = write_png(tmp_path / "t.png", make_texture(120, 160, seed=1))
+    image = write_image(tmp_path / "t.png", make_texture(120, 160, seed=1))
     pairs = [HomographyPair("t/1-2", "view", image, image, np.eye(3))]
     with pytest.raises(ValueError, match="'broken' returned non-finite values"):
         evaluate_pck(pairs, DoGDetector(), [Broken()])

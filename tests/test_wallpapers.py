@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import make_texture
+from conftest import make_texture, write_image
 
 from giftcli.images import ImageError
 from giftcli.wallpapers import (
@@ -22,40 +22,31 @@ from giftcli.wallpapers import (
 REPO = Path(__file__).resolve().parents[1]
 
 
-def put(root: Path, name: str, image: np.ndarray) -> None:
-    path = root / name
-    path.parent.mkdir(parents=True, exist_ok=True)
-    ext = path.suffix
-    ok, data = cv2.imencode(ext, cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-    assert ok
-    path.write_bytes(data.tobytes())
-
-
 @pytest.fixture
 def tree(tmp_path: Path) -> Path:
     """A miniature of the Debian wallpaper packages, with every kind of twin."""
     root = tmp_path / "wallpapers"
     alpha, dark, beta = (make_texture(480, 640, seed=s) for s in (1, 2, 3))
     kde = "usr/share/wallpapers"
-    put(root, f"{kde}/Alpha/contents/images/1280x960.jpg", alpha)
+    write_image(root / f"{kde}/Alpha/contents/images/1280x960.jpg", alpha)
     os.symlink("1280x960.jpg", root / f"{kde}/Alpha/contents/images/640x480.jpg")
-    put(root, f"{kde}/Alpha/contents/images_dark/1280x960.jpg", dark)
-    put(root, f"{kde}/Alpha/contents/screenshot.png", cv2.resize(alpha, (400, 300)))
-    put(root, f"{kde}/Beta/contents/images/1280x960.png", beta)
+    write_image(root / f"{kde}/Alpha/contents/images_dark/1280x960.jpg", dark)
+    write_image(root / f"{kde}/Alpha/contents/screenshot.png", cv2.resize(alpha, (400, 300)))
+    write_image(root / f"{kde}/Beta/contents/images/1280x960.png", beta)
     gnome = "usr/share/backgrounds/gnome"
-    put(root, f"{gnome}/gamma-l.png", make_texture(480, 640, seed=4))
-    put(root, f"{gnome}/gamma-d.png", 255 - make_texture(480, 640, seed=5))
+    write_image(root / f"{gnome}/gamma-l.png", make_texture(480, 640, seed=4))
+    write_image(root / f"{gnome}/gamma-d.png", 255 - make_texture(480, 640, seed=5))
     (root / f"{gnome}/gamma.svg").write_text("<svg/>")
     mate = "usr/share/backgrounds/mate"
     delta = make_texture(480, 640, seed=6)
-    put(root, f"{mate}/Delta.jpg", delta)
-    put(root, f"{mate}/Delta_1280x960.jpg", cv2.resize(delta, (1280, 960)))
+    write_image(root / f"{mate}/Delta.jpg", delta)
+    write_image(root / f"{mate}/Delta_1280x960.jpg", cv2.resize(delta, (1280, 960)))
     aurora = make_texture(480, 640, seed=7)
-    put(root, f"{mate}/Aurora-Cold-no-logo.png", aurora)
+    write_image(root / f"{mate}/Aurora-Cold-no-logo.png", aurora)
     warm = np.clip(aurora * np.array([1.3, 0.9, 0.6]), 0, 255).astype(np.uint8)
-    put(root, f"{mate}/Aurora-Warm-no-logo.png", warm)
-    put(root, f"{mate}/tiny.png", make_texture(200, 300, seed=8))
-    put(root, "usr/share/backgrounds/omega.jpg", make_texture(480, 640, seed=9))
+    write_image(root / f"{mate}/Aurora-Warm-no-logo.png", warm)
+    write_image(root / f"{mate}/tiny.png", make_texture(200, 300, seed=8))
+    write_image(root / "usr/share/backgrounds/omega.jpg", make_texture(480, 640, seed=9))
     return root
 
 

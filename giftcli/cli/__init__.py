@@ -5,11 +5,10 @@ Each area's commands live in their own module and are registered here.
 
 from __future__ import annotations
 
-import os
-
 import click
 
 from .. import __version__
+from ..cpu_runtime import apply_cpu_runtime_defaults
 from .bench import bench
 from .extract import extract
 from .pipeline import import_colmap, match, pairs, pose_eval, reconstruct, viz
@@ -35,10 +34,6 @@ cli.add_command(train)
 
 def main() -> None:
     """Console-script entry point."""
-    # CPU runtime defaults, read when torch loads (the commands import it lazily): huge
-    # pages for big tensors (page faults cost the CNN ~20%), and OpenMP workers that
-    # sleep instead of spinning (spinning on a busy 2-core machine is ~10x slower).
-    # An explicit environment wins. See docs/performance.md.
-    os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    # read when torch loads: the commands import it lazily
+    apply_cpu_runtime_defaults()
     cli(prog_name="gift")

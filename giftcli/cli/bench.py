@@ -71,6 +71,7 @@ weights_option = click.option(
 
 def _apply(options):
     """Decorate a command with a list of click options, in order."""
+
     def decorate(f):
         for option in reversed(options):
             f = option(f)

@@ -240,7 +240,8 @@ class Trainer:
             [_StageDescriptor(name, describe)],
         )
         summary = report.summary()[name]
-        splits = [v["pck@5"] for k, v in summary.items() if k != "all"]
+        # a split whose pairs all went unscored has None: it is left out, not counted as 0
+        splits = [v["pck@5"] for k, v in summary.items() if k != "all" and v["pck@5"] is not None]
         return float(np.mean(splits)) if splits else None
 
     # ----------------------------------------------------------------- checkpoints
