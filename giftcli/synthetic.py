@@ -127,7 +127,9 @@ class HomographyConfig:
     translation_overflow: float = 0.0
 
 
-def _truncated_normal(rng: np.random.Generator, mean: float, std: float, n: int) -> np.ndarray:
+def truncated_normal(
+    rng: np.random.Generator, mean: float, std: float, n: int | tuple[int, ...]
+) -> np.ndarray:
     """Normal samples redrawn until within two standard deviations (TensorFlow's rule)."""
     out = rng.normal(mean, std, n)
     bad = np.abs(out - mean) > 2 * std
@@ -165,12 +167,12 @@ def sample_homography(
         amp_x, amp_y = c.perspective_amplitude_x, c.perspective_amplitude_y
         if not c.allow_artifacts:
             amp_x, amp_y = min(amp_x, margin), min(amp_y, margin)
-        dy = _truncated_normal(rng, 0.0, amp_y / 2, 1)[0]
-        left, right = _truncated_normal(rng, 0.0, amp_x / 2, 2)
+        dy = truncated_normal(rng, 0.0, amp_y / 2, 1)[0]
+        left, right = truncated_normal(rng, 0.0, amp_x / 2, 2)
         quad = quad + np.array([[left, dy], [left, -dy], [right, dy], [right, -dy]])
     if c.scaling:
         scales = np.concatenate(
-            [[1.0], _truncated_normal(rng, 1.0, c.scaling_amplitude / 2, c.n_scales)]
+            [[1.0], truncated_normal(rng, 1.0, c.scaling_amplitude / 2, c.n_scales)]
         )
         centre = quad.mean(axis=0)
         quad = _pick_valid(

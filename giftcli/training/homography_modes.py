@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..synthetic import truncated_normal
+
 
 @dataclass(frozen=True)
 class MotionMode:
@@ -23,7 +25,7 @@ class MotionMode:
     amplitude: float = 0.0
     shortening: float = 0.0
     log2_scale: float = 0.15
-    rotation_deg: float = 5.0
+    rotation_deg: float = 5.0  # truncated-normal sigma = rotation_deg / 2, cut at +-rotation_deg
     rotation_uniform: bool = False
     overflow: float | None = None  # translation allowed past the border (fraction)
 
@@ -37,14 +39,6 @@ AUTHORS_MODES = (
     MotionMode("rotate_move", 0.05, rotation_deg=60.0, rotation_uniform=True),
 )
 """The six modes and probabilities of the reference training recipe."""
-
-
-def _truncnorm(rng: np.random.Generator, limit: float) -> float:
-    """Normal with sigma = limit / 2, truncated at +-limit (rejection sampling)."""
-    while True:
-        v = rng.normal(0.0, limit / 2.0)
-        if abs(v) <= limit:
-            return float(v)
 
 
 def _rotate(points: np.ndarray, angle_deg: float, centre: np.ndarray) -> np.ndarray:
@@ -83,7 +77,7 @@ def sample_homography(
     angle = (
         rng.uniform(-mode.rotation_deg, mode.rotation_deg)
         if mode.rotation_uniform
-        else _truncnorm(rng, mode.rotation_deg)
+        else float(truncated_normal(rng, 0.0, mode.rotation_deg / 2, 1)[0])
     )
     quad = _rotate(quad, angle, centre)
     if mode.overflow is not None:

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from ..images import read_image, resize_max, to_gray
-from ..synthetic import project_points, warp_homography
+from ..synthetic import project_points, truncated_normal, warp_homography
 from .homography_modes import AUTHORS_MODES, MotionMode, local_scale_rotation, sample_homography
 from .photometric import augment
 
@@ -105,15 +105,6 @@ def _harris_points(
     return pts[pick]
 
 
-def _truncated_noise(rng: np.random.Generator, shape: tuple, limit: float) -> np.ndarray:
-    noise = rng.normal(0, limit / 2, shape)
-    bad = np.abs(noise) > limit
-    while bad.any():
-        noise[bad] = rng.normal(0, limit / 2, int(bad.sum()))
-        bad = np.abs(noise) > limit
-    return noise
-
-
 def make_sample(
     pool: ImagePool, index: int, cfg: SampleConfig, rng: np.random.Generator, grid_scales: float
 ) -> TrainingSample | None:
@@ -131,7 +122,7 @@ def make_sample(
     if len(points0) == 0:
         return None
     points1 = project_points(H, points0)
-    points1 = points1 + _truncated_noise(rng, points1.shape, cfg.label_noise_px)
+    points1 = points1 + truncated_normal(rng, 0.0, cfg.label_noise_px / 2, points1.shape)
     scale, angle = local_scale_rotation(H, points0)
     scale_offset = np.rint(np.log(scale) / np.log(grid_scales)).astype(np.int64)
     rotation_offset = np.rint(angle / 45.0).astype(np.int64)
