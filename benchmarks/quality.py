@@ -1,6 +1,6 @@
 """Descriptor quality on our held-out validation wallpapers (``make bench``, after speed.py).
 
-Builds the four synthetic splits (illum, view, es, er) from the images listed in
+Builds the four synthetic splits (illum, view, es, and er over the full circle) from the images in
 benchmarks/validation_images.txt (cached under results/validation/), runs PCK with DoG
 keypoints (1024 per image) shared by gift, gift-r, vcnn and sift, prints the markdown
 table and writes results/quality.{md,json}; then the rotation and scale sweeps on the
@@ -44,7 +44,7 @@ def build_validation_set(
         "num_pairs": pairs_per_image * len(paths),
         "seed": seed,
         "size": list(SYNTHETIC_SIZE),
-        "er_range": "code",
+        "er_range": "paper",  # er over the full circle, as the paper (and our bars) state
         "gift_version": __version__,
     }
     recipe_path = out / "recipe.json"
@@ -52,7 +52,14 @@ def build_validation_set(
     if not (cached and all((out / s).is_dir() for s in SPLITS)):
         for split in SPLITS:
             write_synthetic_set(
-                paths, out, split, recipe["num_pairs"], seed, overwrite=True, progress=progress
+                paths,
+                out,
+                split,
+                recipe["num_pairs"],
+                seed,
+                er_range=recipe["er_range"],
+                overwrite=True,
+                progress=progress,
             )
         atomic_write_text(recipe_path, json.dumps(recipe, indent=2) + "\n")
     return load_pairs(out)
