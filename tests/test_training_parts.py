@@ -15,7 +15,7 @@ from giftcli.training.homography_modes import (
 )
 from giftcli.training.samples import ImagePool, SampleConfig, make_sample
 from giftcli.training.schedule import exclusion_radius, learning_rate
-from giftcli.training.triplet_loss import exclusion_mask, mine_last_violator, triplet_loss
+from giftcli.training.triplet_loss import exclusion_mask, mine_violator, triplet_loss
 
 
 def test_authors_mode_probabilities_sum_to_one() -> None:
@@ -82,9 +82,26 @@ def test_mining_picks_the_last_violator_outside_the_exclusion_zone() -> None:
         ]
     )
     excluded = torch.tensor([[False] * 4, [False, False, False, True], [False] * 4])
-    index, active = mine_last_violator(d_pos2, d_neg2, excluded, margin=0.5)
+    index, active = mine_violator(d_pos2, d_neg2, excluded, margin=0.5, rule="last")
     assert index.tolist()[:2] == [3, 1]
     assert active.tolist() == [True, True, False]
+
+
+def test_random_mining_draws_every_violator_and_nothing_else() -> None:
+    d_pos2 = torch.zeros(2000)
+    d_neg2 = torch.tensor([0.1, 2.0, 0.3, 0.2, 0.4]).repeat(2000, 1)  # violators: 0, 2, 3, 4
+    excluded = torch.zeros(2000, 5, dtype=torch.bool)
+    excluded[:, 4] = True
+    gen = torch.Generator().manual_seed(0)
+    index, active = mine_violator(d_pos2, d_neg2, excluded, 0.5, "random", gen)
+    assert active.all()
+    counts = torch.bincount(index, minlength=5).tolist()
+    assert counts[1] == counts[4] == 0
+    assert all(550 < c < 780 for c in (counts[0], counts[2], counts[3]))  # ~667 each
+    again, _ = mine_violator(
+        d_pos2, d_neg2, excluded, 0.5, "random", torch.Generator().manual_seed(0)
+    )
+    assert torch.equal(index, again)
 
 
 def test_exclusion_mask_is_a_disc_in_raster_order() -> None:

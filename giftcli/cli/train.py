@@ -71,6 +71,13 @@ from .common import device_option, fail, logger, quiet_option, setup_logging
     "authors' 16 px at 640]",
 )
 @click.option("--val-every", type=click.IntRange(min=1), default=200, show_default=True)
+@click.option(
+    "--mining",
+    type=click.Choice(["random", "last"]),
+    default="random",
+    show_default=True,
+    help="negative: a random margin violator, or the last in raster order (reference)",
+)
 @click.option("--checkpoint-every", type=click.IntRange(min=1), default=25, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="continue from the checkpoints in --run-dir")
@@ -93,6 +100,7 @@ def train(
     num_points: int,
     grid_interval: int | None,
     val_every: int,
+    mining: str,
     checkpoint_every: int,
     seed: int,
     resume: bool,
@@ -121,6 +129,7 @@ def train(
             seed=seed,
             val_every=val_every,
             checkpoint_every=checkpoint_every,
+            mining=mining,
             sample=SampleConfig(
                 width=width,
                 height=height,

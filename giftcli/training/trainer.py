@@ -37,7 +37,7 @@ from .schedule import exclusion_radius, learning_rate
 from .triplet_loss import (
     MARGIN,
     exclusion_mask,
-    mine_last_violator,
+    mine_violator,
     squared_distances,
     triplet_loss,
 )
@@ -45,6 +45,9 @@ from .triplet_loss import (
 logger = logging.getLogger("giftcli")
 
 STAGE_IDS = {"stage1": 1, "stage2": 2, "vcnn": 3}
+
+Mining = tuple[float, str, torch.Generator]
+"""(margin, rule, generator) of the negative mining, see :func:`mine_violator`."""
 
 
 @dataclass
@@ -58,6 +61,7 @@ class TrainConfig:
     lr_max: float = 1e-3
     lr_min: float = 1e-4
     margin: float = MARGIN
+    mining: str = "random"
     seed: int = 0
     pool_max_side: int = 640
     val_every: int = 200
@@ -89,7 +93,7 @@ def _stage1_terms(
     sample: TrainingSample,
     grid: GroupGrid,
     radius: float,
-    margin: float,
+    mining: Mining,
     device: torch.device,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Triplet terms on raw group features, every group element aligned by the offsets."""
@@ -123,7 +127,7 @@ def _stage1_terms(
             d_pos2 = d_pos2_all[:, s, r]
             with torch.no_grad():
                 d_neg2 = squared_distances(a, cand)
-            sel, active = mine_last_violator(d_pos2.detach(), d_neg2, excluded, margin)
+            sel, active = mine_violator(d_pos2.detach(), d_neg2, excluded, *mining)
             pos_terms.append(d_pos2)
             neg_terms.append((a - cand[sel]).pow(2).sum(-1))
             actives.append(active & valid[:, s, r])
@@ -137,19 +141,19 @@ def _descriptor_terms(
     embed_selected,
     sample: TrainingSample,
     radius: float,
-    margin: float,
+    mining: Mining,
     device: torch.device,
 ):
     """Triplet terms on descriptors; ``embed_selected(index)`` gives negatives with grad."""
     d_pos2 = (e0 - e1).pow(2).sum(-1)
     excluded = exclusion_mask(_match_cells(sample, device), sample.grid_shape, radius)
     d_neg2 = squared_distances(e0.detach(), cand)
-    sel, active = mine_last_violator(d_pos2.detach(), d_neg2, excluded, margin)
+    sel, active = mine_violator(d_pos2.detach(), d_neg2, excluded, *mining)
     neg = embed_selected(sel)
     return d_pos2, (e0 - neg).pow(2).sum(-1), active
 
 
-def _stage2_terms(model: GIFTModel, sample: TrainingSample, radius, margin, device):
+def _stage2_terms(model: GIFTModel, sample: TrainingSample, radius, mining, device):
     n = len(sample.points0)
     with torch.no_grad():
         warps0 = warp_group(sample.image0, sample.points0, model.grid)
@@ -160,11 +164,11 @@ def _stage2_terms(model: GIFTModel, sample: TrainingSample, radius, margin, devi
         cand = model.embedder(g1[n:])
     e0, e1 = model.embedder(g0), model.embedder(g1[:n])
     return _descriptor_terms(
-        e0, e1, cand, lambda sel: model.embedder(g1[n:][sel]), sample, radius, margin, device
+        e0, e1, cand, lambda sel: model.embedder(g1[n:][sel]), sample, radius, mining, device
     )
 
 
-def _vcnn_terms(model: VCNNModel, sample: TrainingSample, radius, margin, device):
+def _vcnn_terms(model: VCNNModel, sample: TrainingSample, radius, mining, device):
     cnn = model.extractor
 
     def read(image: np.ndarray, points: np.ndarray) -> torch.Tensor:
@@ -177,7 +181,7 @@ def _vcnn_terms(model: VCNNModel, sample: TrainingSample, radius, margin, device
     both = read(sample.image1, np.concatenate([sample.points1, sample.grid1]))
     e1, cand = both[:n], both[n:]
     return _descriptor_terms(
-        e0, e1, cand.detach(), lambda sel: cand[sel], sample, radius, margin, device
+        e0, e1, cand.detach(), lambda sel: cand[sel], sample, radius, mining, device
     )
 
 
@@ -325,7 +329,8 @@ class Trainer:
                     while sample is None:
                         index = int(rng.integers(len(self.pool)))
                         sample = make_sample(self.pool, index, cfg.sample, rng, grid_step)
-                    p, n, a = terms_fn(sample, radius)
+                    mining_rng = torch.Generator().manual_seed(int(rng.integers(2**62)))
+                    p, n, a = terms_fn(sample, radius, (cfg.margin, cfg.mining, mining_rng))
                     pos.append(p)
                     neg.append(n)
                     act.append(a)
@@ -395,7 +400,6 @@ class Trainer:
             self.run_dir / "data_list.txt", "\n".join(str(p) for p in self.image_paths) + "\n"
         )
         t0 = time.time()
-        radius_margin = cfg.margin
         scores: dict[str, float | None] = {}
         if isinstance(model, VCNNModel):
             steps = cfg.stage1_steps + cfg.stage2_steps
@@ -404,7 +408,7 @@ class Trainer:
                 model,
                 model.parameters(),
                 steps,
-                lambda s, r: _vcnn_terms(model, s, r, radius_margin, self.device),
+                lambda s, r, m: _vcnn_terms(model, s, r, m, self.device),
                 lambda img, xy: describe_with_cnn(model.extractor, img, xy),
                 resume,
             )
@@ -420,9 +424,7 @@ class Trainer:
                     model.extractor,
                     model.extractor.parameters(),
                     cfg.stage1_steps,
-                    lambda s, r: _stage1_terms(
-                        model.extractor, s, GIFT_GRID, r, radius_margin, self.device
-                    ),
+                    lambda s, r, m: _stage1_terms(model.extractor, s, GIFT_GRID, r, m, self.device),
                     lambda img, xy: describe_with_cnn(model.extractor, img, xy),
                     resume,
                 )
@@ -436,7 +438,7 @@ class Trainer:
                 model.embedder,
                 model.embedder.parameters(),
                 cfg.stage2_steps,
-                lambda s, r: _stage2_terms(model, s, r, radius_margin, self.device),
+                lambda s, r, m: _stage2_terms(model, s, r, m, self.device),
                 lambda img, xy: model.describe(img, xy),
                 resume,
             )

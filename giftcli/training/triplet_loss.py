@@ -2,10 +2,13 @@
 
 Negatives come from a regular grid of candidates over image 1. Candidates within
 the exclusion radius of the true match are skipped; among the remaining ones that
-violate the margin (``d_neg^2 < d_pos^2 + margin``) the *last in raster order* is
-taken, as the reference CUDA kernel does. Unlike the reference, an anchor with no
-violator is simply inactive (the reference fell back to cell 0, which could be a
-near-positive). The loss is averaged over active triplets only.
+violate the margin (``d_neg^2 < d_pos^2 + margin``) one is taken: the *last in raster
+order*, as the reference CUDA kernel does (``"last"``), or a uniformly random one
+(``"random"``, our default: the raster rule keeps picking the bottom-right cells, which
+after a homography are mostly background fill, and on our short CPU runs it made the
+group CNNs worse than untrained ones, see docs/model.md). Unlike the reference, an
+anchor with no violator is simply inactive (the reference fell back to cell 0, which
+could be a near-positive). The loss is averaged over active triplets only.
 """
 
 from __future__ import annotations
@@ -35,25 +38,40 @@ def squared_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a.pow(2).sum(1, keepdim=True) + b.pow(2).sum(1)[None] - 2.0 * a @ b.T).clamp_min(0)
 
 
+MINING_RULES = ("random", "last")
+
+
 @torch.no_grad()
-def mine_last_violator(
-    d_pos2: torch.Tensor, d_neg2: torch.Tensor, excluded: torch.Tensor, margin: float = MARGIN
+def mine_violator(
+    d_pos2: torch.Tensor,
+    d_neg2: torch.Tensor,
+    excluded: torch.Tensor,
+    margin: float = MARGIN,
+    rule: str = "random",
+    generator: torch.Generator | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pick, per anchor, the last margin-violating candidate in raster order.
+    """Pick, per anchor, one margin-violating candidate outside the exclusion zone.
 
     Args:
         d_pos2: (N,) squared anchor-positive distances.
         d_neg2: (N, G) squared anchor-candidate distances.
         excluded: (N, G) candidates too close to the true match.
+        rule: ``"last"`` (in raster order, the reference) or ``"random"``.
+        generator: the random source of ``"random"`` (CPU), for reproducible runs.
 
     Returns:
         ``(index (N,), active (N,) bool)``; inactive anchors have no violator.
     """
+    if rule not in MINING_RULES:
+        raise ValueError(f"unknown mining rule {rule!r}; choose from {list(MINING_RULES)}")
     violating = (d_neg2 < d_pos2[:, None] + margin) & ~excluded
-    order = torch.arange(d_neg2.shape[1], device=d_neg2.device)
-    last = torch.where(violating, order[None], torch.full_like(d_neg2, -1, dtype=torch.long))
-    index = last.max(dim=1).values
-    return index.clamp_min(0), index >= 0
+    if rule == "last":
+        keys = torch.arange(d_neg2.shape[1], device=d_neg2.device, dtype=d_neg2.dtype)[None]
+        keys = keys.expand_as(d_neg2)
+    else:
+        keys = torch.rand(d_neg2.shape, generator=generator).to(d_neg2.device)
+    keys = torch.where(violating, keys, torch.full_like(keys, -1.0))
+    return keys.argmax(dim=1), violating.any(dim=1)
 
 
 def triplet_loss(
