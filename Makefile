@@ -50,16 +50,20 @@ data/.stamp:
 	for f in data/debs/*.deb; do dpkg -x "$$f" data/wallpapers; done
 	touch $@
 
-# The shipped weights: `make train` (CPU recipe, about 2 h per model on 2 cores; see
-# docs/model.md). Interrupted runs resume from their checkpoints in runs/.
-TRAIN_FLAGS ?= --stage1-steps 600 --stage2-steps 600 --batch-size 2 --width 320 --height 240 \
-	--num-points 256 --val-every 150
+# The shipped weights: `make train` reruns the recipe of docs/model.md exactly (stage 1
+# with the reference's raster mining, stage 2 and vcnn with random violators).
+# Interrupted runs resume from their checkpoints in runs/.
 TRAIN = $(BIN)/gift train data/wallpapers --image-list data/train_images.txt \
-	--val-dir results/train_val $(TRAIN_FLAGS) --resume
+	--val-dir results/train_val --batch-size 2 --width 320 --height 240 --num-points 256 \
+	--stage1-steps 600 --resume
 
 train: install data
 	$(BIN)/python benchmarks/prepare_training.py
-	$(TRAIN) --model gift -o weights/gift.pt --run-dir runs/gift
-	$(TRAIN) --model gift-r -o weights/gift-r.pt --run-dir runs/gift-r \
-		--stage1-from runs/gift/stage1-extractor.pt
-	$(TRAIN) --model vcnn -o weights/vcnn.pt --run-dir runs/vcnn
+	$(TRAIN) --model gift --stage2-steps 0 --val-every 150 --mining last \
+		-o runs/gift/stage1-only.pt --run-dir runs/gift
+	$(TRAIN) --model gift --stage2-steps 600 --val-every 300 --mining random \
+		--stage1-from runs/gift/stage1-extractor.pt -o weights/gift.pt --run-dir runs/gift-s2
+	$(TRAIN) --model gift-r --stage2-steps 400 --val-every 200 --mining random \
+		--stage1-from runs/gift/stage1-extractor.pt -o weights/gift-r.pt --run-dir runs/gift-r2
+	$(TRAIN) --model vcnn --stage2-steps 600 --val-every 600 --mining random \
+		-o weights/vcnn.pt --run-dir runs/vcnn
