@@ -98,16 +98,20 @@ class VCNNModel(nn.Module):
         return describe_with_cnn(self.extractor, image, keypoints)
 
 
-@torch.no_grad()
-def describe_with_cnn(cnn: VanillaCNN, image: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
-    """Descriptors read off one CNN pass over the image at the keypoints, L2-normalised."""
-    if len(keypoints) == 0:
-        return np.zeros((0, cnn.out_channels), np.float32)
+def cnn_descriptors(cnn: VanillaCNN, image: np.ndarray, keypoints: np.ndarray) -> torch.Tensor:
+    """(N, C) L2-normalised descriptors read off one CNN pass at the keypoints (with grad)."""
     device = next(cnn.parameters()).device
     fmap = cnn(normalize_image(torch.from_numpy(np.ascontiguousarray(image[None])).to(device)))
     pts = torch.as_tensor(np.asarray(keypoints), dtype=torch.float32, device=device)
-    desc = l2_normalize(sample_feature_map(fmap, pts[None], cnn.stride)[0])
-    return desc.cpu().numpy().astype(np.float32)
+    return l2_normalize(sample_feature_map(fmap, pts[None], cnn.stride)[0])
+
+
+@torch.no_grad()
+def describe_with_cnn(cnn: VanillaCNN, image: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+    """:func:`cnn_descriptors` as float32 numpy, for inference; empty input -> (0, C)."""
+    if len(keypoints) == 0:
+        return np.zeros((0, cnn.out_channels), np.float32)
+    return cnn_descriptors(cnn, image, keypoints).cpu().numpy().astype(np.float32)
 
 
 def build_model(settings: ModelSettings) -> GIFTModel | VCNNModel:

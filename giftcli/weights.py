@@ -108,6 +108,13 @@ def load_model(
     return model.to(device).eval(), digest
 
 
+def save_torch_atomic(path: Path, obj: dict) -> None:
+    """``torch.save`` that leaves either the old file or the complete new one at ``path``."""
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
 def register_weights(
     name: str, model: GIFTModel | VCNNModel, path: Path, provenance: dict | None = None
 ) -> str:
@@ -118,9 +125,7 @@ def register_weights(
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    buffer = io.BytesIO()
-    torch.save(model.state_dict(), buffer)
-    atomic_write_bytes(path, buffer.getvalue())
+    save_torch_atomic(path, model.state_dict())
     digest = sha256_file(path)
     manifest = read_manifest(path.parent)
     manifest[name] = {

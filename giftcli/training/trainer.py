@@ -25,13 +25,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..atomic import atomic_write_bytes, atomic_write_text
-from ..group_features import group_features_from_warps, sample_feature_map
+from ..atomic import atomic_write_text
+from ..group_features import group_features_from_warps
 from ..group_sampling import GIFT_GRID, GroupGrid, warp_group
-from ..models import GIFTModel, VCNNModel, build_model, describe_with_cnn
-from ..networks import VanillaCNN, l2_normalize, normalize_image
+from ..models import GIFTModel, VCNNModel, build_model, cnn_descriptors, describe_with_cnn
+from ..networks import VanillaCNN
 from ..progress import progress_bar
-from ..weights import ARCHITECTURES, register_weights
+from ..weights import ARCHITECTURES, register_weights, save_torch_atomic
 from .samples import ImagePool, SampleConfig, TrainingSample, make_sample
 from .schedule import exclusion_radius, learning_rate
 from .triplet_loss import (
@@ -169,16 +169,11 @@ def _stage2_terms(model: GIFTModel, sample: TrainingSample, radius, mining, devi
 
 
 def _vcnn_terms(model: VCNNModel, sample: TrainingSample, radius, mining, device):
-    cnn = model.extractor
-
-    def read(image: np.ndarray, points: np.ndarray) -> torch.Tensor:
-        fmap = cnn(normalize_image(torch.from_numpy(image[None]).to(device)))
-        pts = torch.as_tensor(points, dtype=torch.float32, device=device)[None]
-        return l2_normalize(sample_feature_map(fmap, pts, cnn.stride)[0])
-
     n = len(sample.points0)
-    e0 = read(sample.image0, sample.points0)
-    both = read(sample.image1, np.concatenate([sample.points1, sample.grid1]))
+    e0 = cnn_descriptors(model.extractor, sample.image0, sample.points0)
+    both = cnn_descriptors(
+        model.extractor, sample.image1, np.concatenate([sample.points1, sample.grid1])
+    )
     e1, cand = both[:n], both[n:]
     return _descriptor_terms(
         e0, e1, cand.detach(), lambda sel: cand[sel], sample, radius, mining, device
@@ -254,12 +249,6 @@ class Trainer:
 
     def _best_path(self, stage: str) -> Path:
         return self.run_dir / f"{stage}-best.pt"
-
-    @staticmethod
-    def _save(path: Path, obj: dict) -> None:
-        buffer = io.BytesIO()
-        torch.save(obj, buffer)
-        atomic_write_bytes(path, buffer.getvalue())
 
     def _log(self, row: dict) -> None:
         path = self.run_dir / "log.csv"
@@ -347,7 +336,7 @@ class Trainer:
                     val = self.validate(stage, val_fn)
                     if val is not None and (best is None or val > best):
                         best = val
-                        self._save(
+                        save_torch_atomic(
                             self._best_path(stage),
                             {"model": module.state_dict(), "step": done, "val": val},
                         )
@@ -373,7 +362,7 @@ class Trainer:
                 )
                 t_last = now
                 if done % cfg.checkpoint_every == 0 or done == steps:
-                    self._save(
+                    save_torch_atomic(
                         ckpt,
                         {
                             "model": module.state_dict(),
@@ -429,7 +418,7 @@ class Trainer:
                     resume,
                 )
                 self._finish_stage("stage1", model.extractor)
-                self._save(
+                save_torch_atomic(
                     self.run_dir / "stage1-extractor.pt", {"model": model.extractor.state_dict()}
                 )
             model.extractor.requires_grad_(False)
