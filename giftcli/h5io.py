@@ -17,7 +17,9 @@ Root attributes carry provenance (gift version, detector, descriptor, model, sha
 Crash safety: items are first *staged*, each as its own atomically renamed ``.npz``
 in ``<output>.staging/``; a commit copies the old output to a temporary file, adds
 the staged items and atomically replaces the output. A kill at any moment leaves the
-output either as it was or complete, and a rerun commits what was staged.
+output either as it was or complete, and a rerun commits what was staged. Commits come
+after ``commit_every`` items or half as many items as the output holds, whichever is
+more, so the copies cost time linear in the output's final size.
 """
 
 from __future__ import annotations
@@ -147,7 +149,8 @@ class StagedH5Writer:
             error unless ``overwrite``.
         overwrite: start afresh: existing content and staged work are discarded
             (the old output stays in place until the first commit).
-        commit_every: commit after this many staged items.
+        commit_every: commit after this many staged items at least (and after half
+            the output's item count once that is larger).
     """
 
     def __init__(
@@ -158,6 +161,7 @@ class StagedH5Writer:
         self.attrs = {k: v for k, v in attrs.items() if v is not None}
         self.commit_every = commit_every
         self._since_commit = 0
+        self._committed = 0  # items in the output
         for stale in self.path.parent.glob(self.path.name + ".tmp-*"):
             stale.unlink()
         meta_path = self.stage / "meta.json"
@@ -167,10 +171,13 @@ class StagedH5Writer:
             meta = json.loads(meta_path.read_text())
             self._check_same(meta["attrs"], f"staged work in {self.stage}")
             self.fresh = meta["fresh"]
+            if not self.fresh and self.path.exists():
+                self._committed = len(list_h5_names(self.path))
         else:
             self.fresh = overwrite or not self.path.exists()
             if not self.fresh:
                 self._check_same(read_attrs(self.path), str(self.path))
+                self._committed = len(list_h5_names(self.path))
             self.stage.mkdir(parents=True, exist_ok=True)
             self._write_meta()
 
@@ -209,14 +216,16 @@ class StagedH5Writer:
             os.fsync(f.fileno())
         os.replace(tmp, target)
         self._since_commit += 1
-        if self._since_commit >= self.commit_every:
+        if self._since_commit >= max(self.commit_every, self._committed // 2):
             self.commit()
 
     def commit(self) -> None:
         """Merge staged groups into the output atomically."""
         staged = sorted(self.stage.glob("*.npz"))
         tmp = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
-        if not self.fresh and self.path.exists():
+        keep_old = not self.fresh and self.path.exists()
+        committed = self._committed if keep_old else 0
+        if keep_old:
             shutil.copyfile(self.path, tmp)
         with h5py.File(tmp, "a" if tmp.exists() else "w") as f:
             for key, value in self.attrs.items():
@@ -226,6 +235,8 @@ class StagedH5Writer:
                     name = str(z["__name__"])
                     if name in f:
                         del f[name]
+                    else:
+                        committed += 1
                     group = f.create_group(name)
                     for key in z.files:
                         if key != "__name__":
@@ -233,7 +244,7 @@ class StagedH5Writer:
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, self.path)
-        self.fresh = False
+        self.fresh, self._committed = False, committed
         self._write_meta()
         for sf in staged:
             sf.unlink()

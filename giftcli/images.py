@@ -26,6 +26,12 @@ class ImageError(ValueError):
     """An image file that cannot be used; the message names the file."""
 
 
+def read_name_list(path: Path) -> list[str]:
+    """The names listed in a text file: one per line, blank lines and ``#`` comments skipped."""
+    lines = Path(path).read_text().splitlines()
+    return [ln.strip() for ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
+
+
 def list_images(root: Path, image_list: Path | None = None) -> list[str]:
     """Image names (posix paths relative to ``root``), sorted.
 
@@ -36,8 +42,7 @@ def list_images(root: Path, image_list: Path | None = None) -> list[str]:
     if not root.is_dir():
         raise ImageError(f"{root}: not a directory")
     if image_list is not None:
-        lines = Path(image_list).read_text().splitlines()
-        names = [ln.strip() for ln in lines if ln.strip() and not ln.startswith("#")]
+        names = read_name_list(image_list)
         missing = [n for n in names if not (root / n).is_file()]
         if missing:
             raise ImageError(

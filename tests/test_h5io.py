@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import h5py
 import numpy as np
 import pytest
@@ -113,6 +115,32 @@ def test_periodic_commits_and_resume(tmp_path):
         writer.put(f"{i}.jpg", fake_features(2, seed=i))
     assert list_h5_names(path) == ["0.jpg", "1.jpg"]  # committed; 2.jpg only staged
     assert StagedH5Writer(path, ATTRS).done_names() == {"0.jpg", "1.jpg", "2.jpg"}
+
+
+def test_commits_grow_with_the_output_so_copying_stays_linear(tmp_path, monkeypatch):
+    path = tmp_path / "feats.h5"
+    writer = StagedH5Writer(path, ATTRS, commit_every=2)
+    sizes = []
+    commit = writer.commit
+
+    def counted() -> None:
+        commit()
+        sizes.append(len(list_h5_names(path)))
+
+    monkeypatch.setattr(writer, "commit", counted)
+    for i in range(200):
+        writer.put(f"{i}.jpg", fake_features(1, seed=i))
+    # each commit adds at least half of what was there: about log_1.5(100) commits, not 100
+    assert 8 <= len(sizes) <= 14
+    assert all(b - a >= max(2, a // 2) for a, b in itertools.pairwise(sizes))
+    writer.close()
+    assert len(list_h5_names(path)) == 200
+    resumed = StagedH5Writer(path, ATTRS, commit_every=2)  # a rerun counts what is there
+    for i in range(200, 260):
+        resumed.put(f"{i}.jpg", fake_features(1, seed=i))
+    assert len(list_h5_names(path)) == 200  # 60 staged < 200 // 2: not yet committed
+    resumed.close()
+    assert len(list_h5_names(path)) == 260
 
 
 def test_failed_commit_keeps_the_old_output(tmp_path, monkeypatch):

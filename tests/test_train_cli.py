@@ -37,7 +37,7 @@ def _train(args: list[str]) -> None:
 
 @pytest.mark.parametrize("model", ["gift", "vcnn"])
 def test_train_writes_loadable_weights_and_provenance(train_images, tmp_path, model) -> None:
-    (tmp_path / "exclude.txt").write_text("held_out.png\n")
+    (tmp_path / "exclude.txt").write_text("# held out for validation\n\nheld_out.png\n")
     out = tmp_path / "w" / f"{model}.pt"
     _train(
         [
@@ -54,6 +54,8 @@ def test_train_writes_loadable_weights_and_provenance(train_images, tmp_path, mo
             "2",
             "--exclude-list",
             str(tmp_path / "exclude.txt"),
+            "--motion",
+            "wide-half",
         ]
     )
     loaded, sha = load_model(model, "cpu", out.parent)
@@ -62,7 +64,8 @@ def test_train_writes_loadable_weights_and_provenance(train_images, tmp_path, mo
     assert manifest[model]["trained"]["num_images"] == 3
     info = json.loads(out.with_suffix(".train.json").read_text())
     assert not any("held_out" in p for p in info["data_list"])
-    assert (tmp_path / "run" / "config.json").is_file()
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["sample"]["modes"]["rotate_wide"] == pytest.approx(0.25)
     log = (tmp_path / "run" / "log.csv").read_text().splitlines()
     assert len(log) == 1 + 4  # header + 2 + 2 steps (vcnn: 4 steps of one stage)
     rng = np.random.default_rng(0)

@@ -9,6 +9,7 @@ import torch
 from giftcli.synthetic import project_points
 from giftcli.training.homography_modes import (
     AUTHORS_MODES,
+    MOTION_MIXES,
     MotionMode,
     local_scale_rotation,
     sample_homography,
@@ -44,6 +45,32 @@ def test_rotation_only_mode_gives_uniform_rotations_up_to_60_degrees() -> None:
     angles = np.abs(angles)
     assert angles.max() <= 60.0 + 1e-6 and angles.max() > 50.0
     assert 20 < np.median(angles) < 40  # uniform on [0, 60]: median 30
+
+
+@pytest.mark.parametrize("name", sorted(MOTION_MIXES))
+def test_motion_mixes_are_distributions(name: str) -> None:
+    modes = MOTION_MIXES[name]
+    assert sum(m.probability for m in modes) == pytest.approx(1.0)
+    assert len({m.name for m in modes}) == len(modes)
+
+
+@pytest.mark.parametrize("mix,max_turn", [("wide-half", 90.0), ("wide-full", 180.0)])
+def test_wide_mixes_reach_large_zooms_and_turns(mix: str, max_turn: float) -> None:
+    rng = np.random.default_rng(0)
+    centre = np.array([[160.0, 120.0]])
+    zooms, turns = [], []
+    for _ in range(800):
+        H, name = sample_homography(320, 240, rng, MOTION_MIXES[mix])
+        scale, angle = local_scale_rotation(H, project_points(np.linalg.inv(H), centre))
+        if name == "scale_wide":
+            zooms.append(abs(np.log2(scale[0])))
+        elif name == "rotate_wide":
+            turns.append(abs(angle[0]))
+    assert 150 < len(zooms) < 250 and 150 < len(turns) < 250  # a quarter each
+    zooms, turns = np.array(zooms), np.array(turns)
+    assert zooms.min() >= 0.5 - 1e-6 and zooms.max() <= 2.2 + 1e-6 and zooms.max() > 2.0
+    assert turns.max() <= max_turn + 1e-6 and turns.max() > 0.9 * max_turn
+    assert np.median(turns) == pytest.approx(max_turn / 2, rel=0.2)  # uniform
 
 
 @pytest.mark.parametrize("scale,angle", [(1.0, 0.0), (0.5, 90.0), (2.0, -45.0), (0.7, 30.0)])

@@ -78,6 +78,14 @@ from .common import device_option, fail, logger, quiet_option, setup_logging
     show_default=True,
     help="negative: a random margin violator, or the last in raster order (reference)",
 )
+@click.option(
+    "--motion",
+    type=click.Choice(["authors", "wide-half", "wide-full"]),
+    default="authors",
+    show_default=True,
+    help="homography mix: the reference's six modes, or half of them plus wide zooms and "
+    "uniform turns over half (gift) or all (gift-r) of the circle",
+)
 @click.option("--checkpoint-every", type=click.IntRange(min=1), default=25, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="continue from the checkpoints in --run-dir")
@@ -101,6 +109,7 @@ def train(
     grid_interval: int | None,
     val_every: int,
     mining: str,
+    motion: str,
     checkpoint_every: int,
     seed: int,
     resume: bool,
@@ -109,7 +118,8 @@ def train(
 ) -> None:
     """Train a descriptor on the images under IMAGE_DIR (synthetic homography pairs)."""
     from ..devices import resolve_device
-    from ..images import ImageError, list_images
+    from ..images import ImageError, list_images, read_name_list
+    from ..training.homography_modes import MOTION_MIXES
     from ..training.samples import SampleConfig
     from ..training.trainer import TrainConfig, Trainer
 
@@ -117,7 +127,7 @@ def train(
     try:
         names = list_images(image_dir, image_list)
         if exclude_list is not None:
-            excluded = {ln.strip() for ln in exclude_list.read_text().splitlines() if ln.strip()}
+            excluded = set(read_name_list(exclude_list))
             names = [n for n in names if n not in excluded]
         if len(names) < 2:
             fail(f"{image_dir}: training needs at least 2 images, found {len(names)}")
@@ -135,6 +145,7 @@ def train(
                 height=height,
                 num_points=num_points,
                 grid_interval=grid_interval or max(2, round(16 * width / 640)),
+                modes=MOTION_MIXES[motion],
             ),
         )
         trainer = Trainer(

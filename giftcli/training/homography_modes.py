@@ -7,7 +7,7 @@ image corners)``: image 1 shows the quad region of image 0.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -25,6 +25,7 @@ class MotionMode:
     amplitude: float = 0.0
     shortening: float = 0.0
     log2_scale: float = 0.15
+    log2_scale_min: float = 0.0  # |log2 scale| is drawn from [log2_scale_min, log2_scale]
     rotation_deg: float = 5.0  # truncated-normal sigma = rotation_deg / 2, cut at +-rotation_deg
     rotation_uniform: bool = False
     overflow: float | None = None  # translation allowed past the border (fraction)
@@ -39,6 +40,26 @@ AUTHORS_MODES = (
     MotionMode("rotate_move", 0.05, rotation_deg=60.0, rotation_uniform=True),
 )
 """The six modes and probabilities of the reference training recipe."""
+
+
+def _wide_mix(rotation_deg: float) -> tuple[MotionMode, ...]:
+    authors = tuple(replace(m, probability=m.probability * 0.5) for m in AUTHORS_MODES)
+    return authors + (
+        MotionMode("scale_wide", 0.25, log2_scale=2.2, log2_scale_min=0.5),
+        MotionMode("rotate_wide", 0.25, rotation_deg=rotation_deg, rotation_uniform=True),
+    )
+
+
+MOTION_MIXES: dict[str, tuple[MotionMode, ...]] = {
+    "authors": AUTHORS_MODES,
+    "wide-half": _wide_mix(90.0),
+    "wide-full": _wide_mix(180.0),
+}
+"""Named mode mixes for ``gift train --motion``. ``authors`` is the reference recipe, in
+which only 5 % of the pairs turn by more than 30 deg and none zooms past 2.3x; the
+``wide`` mixes keep it for half the pairs and add zooms of 2^0.5..2^2.2 (1.4x-4.6x, either
+way) and uniform in-plane turns over half the circle (``gift``'s ±90 deg group) or the
+full circle (``gift-r``), a quarter of the pairs each."""
 
 
 def _rotate(points: np.ndarray, angle_deg: float, centre: np.ndarray) -> np.ndarray:
@@ -73,7 +94,11 @@ def sample_homography(
         )
         quad += np.array([[d, ds], [-d, -ds], [d, -ds], [-d, ds]])
     centre = quad.mean(axis=0)
-    quad = (quad - centre) * 2.0 ** rng.uniform(-mode.log2_scale, mode.log2_scale) + centre
+    if mode.log2_scale_min > 0:
+        log2_scale = rng.uniform(mode.log2_scale_min, mode.log2_scale) * rng.choice((-1.0, 1.0))
+    else:  # the reference draw (kept as is so that earlier runs replay bit for bit)
+        log2_scale = rng.uniform(-mode.log2_scale, mode.log2_scale)
+    quad = (quad - centre) * 2.0**log2_scale + centre
     angle = (
         rng.uniform(-mode.rotation_deg, mode.rotation_deg)
         if mode.rotation_uniform

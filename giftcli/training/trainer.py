@@ -72,7 +72,7 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        d["sample"]["modes"] = [m["name"] for m in d["sample"]["modes"]]
+        d["sample"]["modes"] = {m["name"]: m["probability"] for m in d["sample"]["modes"]}
         return d
 
 
@@ -240,8 +240,15 @@ class Trainer:
         )
         summary = report.summary()[name]
         # a split whose pairs all went unscored has None: it is left out, not counted as 0
-        splits = [v["pck@5"] for k, v in summary.items() if k != "all" and v["pck@5"] is not None]
-        return float(np.mean(splits)) if splits else None
+        splits = {
+            k: v["pck@5"] for k, v in summary.items() if k != "all" and v["pck@5"] is not None
+        }
+        logger.info(
+            "%s validation PCK@5: %s",
+            name,
+            ", ".join(f"{k} {100 * v:.1f}" for k, v in sorted(splits.items())),
+        )
+        return float(np.mean(list(splits.values()))) if splits else None
 
     # ----------------------------------------------------------------- checkpoints
     def _ckpt_path(self, stage: str) -> Path:
