@@ -2,7 +2,8 @@
 
 ``gift`` and ``gift-r`` are the GIFT networks, ``vcnn`` the paper's vanilla-CNN
 baseline and ``sift`` OpenCV's SIFT computed at the detector's keypoints (with their
-DoG scale and orientation). Every descriptor is float32 and L2-normalised.
+DoG scale and orientation). Every descriptor is float32 and L2-normalised; learned
+ones compute in the precision they were built with (giftcli/precision.py).
 """
 
 from __future__ import annotations
@@ -17,23 +18,28 @@ from .detectors import Keypoints
 from .images import to_gray
 from .models import GIFTModel, VCNNModel
 from .networks import l2_normalize
+from .precision import DTYPES, resolve_precision
 from .weights import ARCHITECTURES, load_model
 
 DESCRIPTORS = ("gift", "gift-r", "vcnn", "sift")
 
 
 class LearnedDescriptor:
-    """A GIFT / GIFT-R / VCNN model used as a descriptor."""
+    """A GIFT / GIFT-R / VCNN model used as a descriptor, in ``precision`` (fp32/bf16)."""
 
-    def __init__(self, name: str, model: GIFTModel | VCNNModel, sha256: str) -> None:
+    def __init__(
+        self, name: str, model: GIFTModel | VCNNModel, sha256: str, precision: str = "fp32"
+    ) -> None:
         self.name = name
         self.model = model
         self.sha256 = sha256
         self.dim = model.dim
+        self.precision = precision
 
     def describe(self, image: np.ndarray, keypoints: Keypoints) -> np.ndarray:
         """(H, W, 3) uint8 RGB image + keypoints -> (N, D) float32 descriptors."""
-        return self.model.describe(image, keypoints.xy)
+        sizes, angles = (keypoints.sizes, keypoints.angles) if keypoints.measured else (None, None)
+        return self.model.describe(image, keypoints.xy, sizes, angles, dtype=DTYPES[self.precision])
 
 
 class SIFTDescriptor:
@@ -42,6 +48,7 @@ class SIFTDescriptor:
     name = "sift"
     dim = 128
     sha256 = ""
+    precision = "fp32"
 
     def __init__(self) -> None:
         self.sift = cv2.SIFT_create(enable_precise_upscale=True)
@@ -57,7 +64,10 @@ class SIFTDescriptor:
 
 
 def make_descriptor(
-    name: str, device: torch.device | str = "cpu", weights: Path | None = None
+    name: str,
+    device: torch.device | str = "cpu",
+    weights: Path | None = None,
+    precision: str = "auto",
 ) -> LearnedDescriptor | SIFTDescriptor:
     """Build a descriptor by registry name; learned ones load from the weights manifest.
 
@@ -65,10 +75,12 @@ def make_descriptor(
         name: one of :data:`DESCRIPTORS`.
         device: where learned models run.
         weights: a weights folder with a ``manifest.json`` (default: the shipped one).
+        precision: ``auto``, ``fp32`` or ``bf16`` (see giftcli/precision.py).
     """
+    precision = resolve_precision(precision, device)
     if name == "sift":
         return SIFTDescriptor()
     if name not in ARCHITECTURES:
         raise ValueError(f"unknown descriptor {name!r}; choose from {list(DESCRIPTORS)}")
     model, digest = load_model(name, device, weights)
-    return LearnedDescriptor(name, model, digest)
+    return LearnedDescriptor(name, model, digest, precision)

@@ -16,6 +16,9 @@ class Keypoints:
 
     ``sizes``/``angles``/``octaves`` follow OpenCV's ``KeyPoint`` (diameter in px,
     degrees, packed octave) so that SIFT can describe DoG keypoints as it found them.
+    ``measured`` says whether sizes and angles were measured in the image (DoG) or
+    are placeholders (the grid detector): only measured ones place GIFT's
+    ``detector`` group windows.
     """
 
     xy: np.ndarray  # (N, 2) float32
@@ -23,12 +26,13 @@ class Keypoints:
     sizes: np.ndarray  # (N,) float32
     angles: np.ndarray  # (N,) float32, -1 = no orientation
     octaves: np.ndarray  # (N,) int32
+    measured: bool = True
 
     def __len__(self) -> int:
         return len(self.xy)
 
     def subset(self, index: np.ndarray) -> Keypoints:
-        return Keypoints(*(a[index] for a in self.arrays()))
+        return Keypoints(*(a[index] for a in self.arrays()), measured=self.measured)
 
     def arrays(self) -> tuple[np.ndarray, ...]:
         return self.xy, self.scores, self.sizes, self.angles, self.octaves
@@ -116,6 +120,7 @@ class GridDetector:
             np.full(n, self.size, np.float32),
             np.zeros(n, np.float32),
             np.zeros(n, np.int32),
+            measured=False,
         )
 
 

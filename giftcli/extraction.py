@@ -110,6 +110,7 @@ def provenance(
         "descriptor": descriptor.name,
         "descriptor_dim": int(descriptor.dim),
         "weights_sha256": descriptor.sha256,
+        "precision": descriptor.precision,
         "resize_max": int(max_side or 0),
         "keypoint_convention": "pixel centre of the top-left pixel is (0, 0)",
     }

@@ -29,19 +29,26 @@ def sample_feature_map(fmap: torch.Tensor, points: torch.Tensor, stride: int) ->
     return out[:, :, 0].transpose(1, 2)
 
 
-def _run_cnn(cnn: VanillaCNN, images: list[np.ndarray], device: torch.device) -> torch.Tensor:
+def _run_cnn(
+    cnn: VanillaCNN, images: list[np.ndarray], device: torch.device, dtype: torch.dtype
+) -> torch.Tensor:
     batch = torch.from_numpy(np.stack(images)).to(device)
-    return cnn(normalize_image(batch))
+    return cnn(normalize_image(batch, dtype))
 
 
 def group_features_from_warps(
-    cnn: VanillaCNN, warps: GroupWarps, device: torch.device, batched: bool = True
+    cnn: VanillaCNN,
+    warps: GroupWarps,
+    device: torch.device,
+    batched: bool = True,
+    dtype: torch.dtype = torch.float32,
 ) -> torch.Tensor:
     """Run the CNN over prepared warps and sample it at their keypoints (differentiable).
 
     Warps that share an output size (at each scale, the +-90, the +-45 and the 0
     degree warps) go through the CNN as one batch; ``batched=False`` runs the
-    reference way, one batch-1 pass per group element (same result).
+    reference way, one batch-1 pass per group element (same result). ``dtype`` is
+    the precision the CNN computes in; the features are float32 either way.
 
     Returns:
         (N, C, S, R) float32 tensor on ``device``: scale on axis 2, rotation on axis 3.
@@ -56,7 +63,7 @@ def group_features_from_warps(
         groups[img.shape[:2] if batched else (k, k)].append(k)
     per_element: list[torch.Tensor | None] = [None] * grid.size
     for members in groups.values():
-        fmap = _run_cnn(cnn, [warps.images[k] for k in members], device)
+        fmap = _run_cnn(cnn, [warps.images[k] for k in members], device, dtype)
         pts = torch.from_numpy(np.stack([warps.points[k] for k in members])).float().to(device)
         for k, f in zip(members, sample_feature_map(fmap, pts, cnn.stride), strict=True):
             per_element[k] = f
@@ -72,6 +79,7 @@ def compute_group_features(
     grid: GroupGrid,
     device: torch.device,
     batched: bool = True,
+    dtype: torch.dtype = torch.float32,
 ) -> torch.Tensor:
     """Group features of each keypoint of an (H, W, 3) uint8 RGB image.
 
@@ -82,8 +90,10 @@ def compute_group_features(
         grid: group elements to sample.
         device: where the CNN runs.
         batched: batch same-size warps (see :func:`group_features_from_warps`).
+        dtype: the precision the CNN computes in (float32 or bfloat16).
 
     Returns:
         (N, C, S, R) float32 tensor on ``device``: scale on axis 2, rotation on axis 3.
     """
-    return group_features_from_warps(cnn, warp_group(image, keypoints, grid), device, batched)
+    warps = warp_group(image, keypoints, grid)
+    return group_features_from_warps(cnn, warps, device, batched, dtype)

@@ -22,12 +22,16 @@ import torch
 
 from .atomic import atomic_write_bytes, atomic_write_text
 from .group_sampling import GIFT_GRID, GIFT_R_GRID
+from .group_windows import GroupWindow
 from .models import GIFTModel, ModelSettings, VCNNModel, build_model
 
 ARCHITECTURES: dict[str, ModelSettings] = {
     "gift": ModelSettings("gift", (16, 32, 32, 32), (1,), GIFT_GRID),
     "gift-r": ModelSettings("gift", (16, 32, 32, 32), (1,), GIFT_R_GRID),
     "vcnn": ModelSettings("vcnn", (32, 64, 128, 128), (0, 1, 2)),
+    "gift-dw": ModelSettings(
+        "gift", (16, 32, 32, 32), (1,), GIFT_GRID, window=GroupWindow("detector")
+    ),
 }
 """The architecture of each learned descriptor name."""
 

@@ -20,6 +20,7 @@ from giftcli import __version__, images
 from giftcli.cli import cli
 from giftcli.h5io import list_h5_names, read_attrs, read_features
 from giftcli.images import list_images, read_image
+from giftcli.precision import DTYPES, resolve_precision
 from giftcli.weights import WEIGHTS_ENV, load_model, read_manifest
 
 GIFT = [sys.executable, "-m", "giftcli"]
@@ -73,13 +74,14 @@ def test_extract_writes_hloc_layout(weights_env, random_weights_dir, image_dir, 
     assert (attrs["detector"], attrs["descriptor"], attrs["descriptor_dim"]) == ("dog", "gift", 128)
     assert attrs["weights_sha256"] == read_manifest(random_weights_dir)["gift"]["sha256"]
     assert attrs["resize_max"] == 640
+    assert attrs["precision"] == resolve_precision("auto")  # the default
     model, _ = load_model("gift", directory=random_weights_dir)
     for name in names:
         image = read_image(image_dir / name)
         feats = assert_valid_features(out, name, (image.shape[1], image.shape[0]))
         assert 0 < len(feats.keypoints) <= 40
         # What was stored is the model's description of the stored keypoints.
-        expected = model.describe(image, feats.keypoints)
+        expected = model.describe(image, feats.keypoints, dtype=DTYPES[attrs["precision"]])
         np.testing.assert_allclose(feats.descriptors, expected, atol=1e-5)
 
 

@@ -6,9 +6,17 @@ from pathlib import Path
 
 import click
 
-from .common import device_option, fail, load_descriptors, logger, quiet_option, setup_logging
+from .common import (
+    device_option,
+    fail,
+    load_descriptors,
+    logger,
+    precision_option,
+    quiet_option,
+    setup_logging,
+)
 
-DESCRIPTOR_CHOICES = ["gift", "gift-r", "vcnn", "sift"]
+DESCRIPTOR_CHOICES = ["gift", "gift-dw", "gift-r", "vcnn", "sift"]
 SPLIT_CHOICES = ["illum", "view", "es", "er"]
 
 
@@ -98,6 +106,7 @@ def bench() -> None:
 )
 @weights_option
 @device_option
+@precision_option
 @click.option(
     "--json",
     "json_path",
@@ -114,6 +123,7 @@ def pck(
     resize_max: int,
     weights: Path | None,
     device: str,
+    precision: str,
     json_path: Path | None,
     quiet: bool,
 ) -> None:
@@ -133,7 +143,9 @@ def pck(
     try:
         pairs = load_pairs(data)
         det = make_detector(detector, max_keypoints=max_keypoints, grid_step=grid_step)
-        descriptors, unavailable = load_descriptors(list(descriptor_names), device, weights)
+        descriptors, unavailable = load_descriptors(
+            list(descriptor_names), device, weights, precision
+        )
         if not descriptors:
             fail("no descriptor could be loaded: " + "; ".join(unavailable.values()))
         logger.info("%d pairs in %s", len(pairs), data)
@@ -304,6 +316,7 @@ def make_synthetic(
 )
 @weights_option
 @device_option
+@precision_option
 @quiet_option
 def sweep(
     image_dir: Path,
@@ -319,6 +332,7 @@ def sweep(
     scales: tuple[float, ...] | None,
     weights: Path | None,
     device: str,
+    precision: str,
     quiet: bool,
 ) -> None:
     """PCK as rotation (0-180 deg) and scale (1x-4x) grow, as CSV, PNG plot and table."""
@@ -334,7 +348,9 @@ def sweep(
             fail(f"{image_dir}: no images found (looked for jpg, png, ppm, ...)")
         images = [crop_to_size(read_image(image_dir / n)) for n in names]
         det = make_detector(detector, max_keypoints=max_keypoints, grid_step=grid_step)
-        descriptors, unavailable = load_descriptors(list(descriptor_names), device, weights)
+        descriptors, unavailable = load_descriptors(
+            list(descriptor_names), device, weights, precision
+        )
         if not descriptors:
             fail("no descriptor could be loaded: " + "; ".join(unavailable.values()))
         for kind in dict.fromkeys(kinds):

@@ -36,10 +36,18 @@ quiet_option = click.option("-q", "--quiet", is_flag=True, help="no progress bar
 device_option = click.option(
     "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True
 )
+precision_option = click.option(
+    "--precision",
+    type=click.Choice(["auto", "fp32", "bf16"]),
+    default="auto",
+    show_default=True,
+    help="network compute precision; auto: bf16 where the CPU (AMX-BF16, AVX-512 BF16) or "
+    "GPU runs it natively, else fp32. Descriptors are float32 either way",
+)
 
 
 def load_descriptors(
-    names: list[str], device: str, weights: Path | None
+    names: list[str], device: str, weights: Path | None, precision: str = "auto"
 ) -> tuple[list, dict[str, str]]:
     """Build the named descriptors; those whose weights cannot be loaded are set aside.
 
@@ -58,7 +66,7 @@ def load_descriptors(
     descriptors, unavailable = [], {}
     for name in dict.fromkeys(names):
         try:
-            descriptors.append(make_descriptor(name, resolved, weights))
+            descriptors.append(make_descriptor(name, resolved, weights, precision))
         except WeightsError as e:
             unavailable[name] = str(e)
             logger.warning("%s: not evaluated: %s", name, e)

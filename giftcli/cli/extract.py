@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .common import device_option, fail, logger, quiet_option, setup_logging
+from .common import device_option, fail, logger, precision_option, quiet_option, setup_logging
 
 
 @click.command()
@@ -30,7 +30,7 @@ from .common import device_option, fail, logger, quiet_option, setup_logging
 @click.option("--detector", type=click.Choice(["dog", "grid"]), default="dog", show_default=True)
 @click.option(
     "--descriptor",
-    type=click.Choice(["gift", "gift-r", "sift", "vcnn"]),
+    type=click.Choice(["gift", "gift-dw", "gift-r", "sift", "vcnn"]),
     default="gift",
     show_default=True,
 )
@@ -62,6 +62,7 @@ from .common import device_option, fail, logger, quiet_option, setup_logging
     help="weights folder with a manifest.json (default: the shipped weights)",
 )
 @device_option
+@precision_option
 @click.option("--overwrite", is_flag=True, help="recompute every image, replace the output")
 @quiet_option
 def extract(
@@ -76,6 +77,7 @@ def extract(
     resize_max: int,
     weights: Path | None,
     device: str,
+    precision: str,
     overwrite: bool,
     quiet: bool,
 ) -> None:
@@ -93,7 +95,7 @@ def extract(
         fail("give an output: -o feats.h5 and/or --colmap-db db.db")
     try:
         det = make_detector(detector, max_keypoints=max_keypoints, grid_step=grid_step)
-        desc = make_descriptor(descriptor, resolve_device(device), weights)
+        desc = make_descriptor(descriptor, resolve_device(device), weights, precision)
         attrs = provenance(det, desc, resize_max)
         sinks = []
         if output is not None:

@@ -9,7 +9,14 @@ from pathlib import Path
 import click
 
 from ..relative_pose import DEFAULT_THRESHOLD_PX
-from .common import device_option, fail, logger, quiet_option, setup_logging
+from .common import (
+    device_option,
+    fail,
+    logger,
+    precision_option,
+    quiet_option,
+    setup_logging,
+)
 
 existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
 existing_dir = click.Path(exists=True, file_okay=False, path_type=Path)
@@ -356,7 +363,7 @@ def reconstruct(
 @click.option("--detector", type=click.Choice(["dog", "grid"]), default="dog", show_default=True)
 @click.option(
     "--descriptor",
-    type=click.Choice(["gift", "gift-r", "sift", "vcnn"]),
+    type=click.Choice(["gift", "gift-dw", "gift-r", "sift", "vcnn"]),
     help="descriptor to extract with (default: gift); with --features, the one they must have",
 )
 @click.option("--max-keypoints", type=click.IntRange(min=1), default=4096, show_default=True)
@@ -371,6 +378,7 @@ def reconstruct(
 @ratio_option
 @max_distance_option
 @device_option
+@precision_option
 @click.option("--overwrite", is_flag=True, help="remake the features and matches it made before")
 @quiet_option
 def pose_eval(
@@ -389,6 +397,7 @@ def pose_eval(
     ratio: float | None,
     max_distance: float | None,
     device: str,
+    precision: str,
     overwrite: bool,
     quiet: bool,
 ) -> None:
@@ -415,7 +424,7 @@ def pose_eval(
         if features is None:
             extractor = Extractor(
                 make_detector(detector, max_keypoints=max_keypoints),
-                make_descriptor(descriptor or "gift", torch_device, weights),
+                make_descriptor(descriptor or "gift", torch_device, weights, precision),
                 resize_max,
             )
         _, summaries = evaluate_dataset(

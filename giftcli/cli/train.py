@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .common import device_option, fail, logger, quiet_option, setup_logging
+from .common import device_option, fail, logger, precision_option, quiet_option, setup_logging
 
 
 @click.command()
@@ -19,7 +19,11 @@ from .common import device_option, fail, logger, quiet_option, setup_logging
     help="weights file to write, e.g. weights/gift.pt (registered in its manifest)",
 )
 @click.option(
-    "--model", type=click.Choice(["gift", "gift-r", "vcnn"]), default="gift", show_default=True
+    "--model",
+    type=click.Choice(["gift", "gift-dw", "gift-r", "vcnn"]),
+    default="gift",
+    show_default=True,
+    help="gift-dw: gift with group windows at the detected scale and orientation",
 )
 @click.option(
     "--image-list",
@@ -89,7 +93,15 @@ from .common import device_option, fail, logger, quiet_option, setup_logging
 @click.option("--checkpoint-every", type=click.IntRange(min=1), default=25, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="continue from the checkpoints in --run-dir")
+@click.option(
+    "--window-noise",
+    type=(float, float),
+    default=(0.1, 10.0),
+    show_default=True,
+    help="gift-dw: detector error of the simulated detections, std in octaves and degrees",
+)
 @device_option
+@precision_option
 @quiet_option
 def train(
     image_dir: Path,
@@ -113,12 +125,15 @@ def train(
     checkpoint_every: int,
     seed: int,
     resume: bool,
+    window_noise: tuple[float, float],
     device: str,
+    precision: str,
     quiet: bool,
 ) -> None:
     """Train a descriptor on the images under IMAGE_DIR (synthetic homography pairs)."""
     from ..devices import resolve_device
     from ..images import ImageError, list_images, read_name_list
+    from ..precision import resolve_precision
     from ..training.homography_modes import MOTION_MIXES
     from ..training.samples import SampleConfig
     from ..training.trainer import TrainConfig, Trainer
@@ -140,12 +155,14 @@ def train(
             val_every=val_every,
             checkpoint_every=checkpoint_every,
             mining=mining,
+            precision=resolve_precision(precision, resolve_device(device)),
             sample=SampleConfig(
                 width=width,
                 height=height,
                 num_points=num_points,
                 grid_interval=grid_interval or max(2, round(16 * width / 640)),
                 modes=MOTION_MIXES[motion],
+                window_noise=window_noise,
             ),
         )
         trainer = Trainer(

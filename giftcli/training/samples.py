@@ -34,6 +34,8 @@ class SampleConfig:
     crop_probability: float = 0.8
     augment_effects: int = 5
     modes: tuple[MotionMode, ...] = AUTHORS_MODES
+    window_noise: tuple[float, float] = (0.1, 10.0)
+    """Detector error of simulated detections: std in octaves and in degrees."""
 
 
 @dataclass
@@ -56,6 +58,53 @@ class TrainingSample:
     scale_offset: np.ndarray
     rotation_offset: np.ndarray
     grid_step: float
+    local_scale: np.ndarray
+    local_angle: np.ndarray
+
+
+@dataclass
+class Detections:
+    """Simulated detector geometry (OpenCV sizes in px, angles in deg) of a sample's points.
+
+    ``*0`` belong to ``points0``, ``*1`` to ``points1`` followed by ``grid1``.
+    """
+
+    sizes0: np.ndarray
+    angles0: np.ndarray
+    sizes1: np.ndarray
+    angles1: np.ndarray
+
+
+SIMULATED_SIZES = (1.8, 14.4)
+"""Range of simulated DoG diameters in px (log-uniform): the 5-95 % range of DoG
+sizes on the validation images (benchmarks/dog_geometry.py, docs/model.md)."""
+
+
+def simulate_detections(
+    sample: TrainingSample, cfg: SampleConfig, rng: np.random.Generator
+) -> Detections:
+    """Detector sizes and angles for a sample, as DoG would measure them.
+
+    Image-0 points get a random size and orientation; their matches in image 1 get
+    the same ones moved by the homography's local scale and rotation, plus the
+    detector's error (``cfg.window_noise``); the negative candidates get independent
+    random ones. Group windows placed from these see what inference will see.
+    """
+    n, g = len(sample.points0), len(sample.grid1)
+    lo, hi = np.log2(SIMULATED_SIZES)
+    noise_oct, noise_deg = cfg.window_noise
+    sizes0 = 2.0 ** rng.uniform(lo, hi, n)
+    angles0 = rng.uniform(0.0, 360.0, n)
+    sizes1 = sizes0 * sample.local_scale * 2.0 ** rng.normal(0.0, noise_oct, n)
+    angles1 = (angles0 + sample.local_angle + rng.normal(0.0, noise_deg, n)) % 360.0
+    grid_sizes = 2.0 ** rng.uniform(lo, hi, g)
+    grid_angles = rng.uniform(0.0, 360.0, g)
+    return Detections(
+        sizes0,
+        angles0,
+        np.concatenate([sizes1, grid_sizes]),
+        np.concatenate([angles1, grid_angles]),
+    )
 
 
 class ImagePool:
@@ -142,4 +191,6 @@ def make_sample(
         scale_offset,
         rotation_offset,
         float(step),
+        scale,
+        angle,
     )

@@ -30,9 +30,10 @@ from ..group_features import group_features_from_warps
 from ..group_sampling import GIFT_GRID, GroupGrid, warp_group
 from ..models import GIFTModel, VCNNModel, build_model, cnn_descriptors, describe_with_cnn
 from ..networks import VanillaCNN
+from ..precision import DTYPES
 from ..progress import progress_bar
 from ..weights import ARCHITECTURES, register_weights, save_torch_atomic
-from .samples import ImagePool, SampleConfig, TrainingSample, make_sample
+from .samples import ImagePool, SampleConfig, TrainingSample, make_sample, simulate_detections
 from .schedule import exclusion_radius, learning_rate
 from .triplet_loss import (
     MARGIN,
@@ -62,6 +63,7 @@ class TrainConfig:
     lr_min: float = 1e-4
     margin: float = MARGIN
     mining: str = "random"
+    precision: str = "fp32"
     seed: int = 0
     pool_max_side: int = 640
     val_every: int = 200
@@ -74,12 +76,6 @@ class TrainConfig:
         d = asdict(self)
         d["sample"]["modes"] = {m["name"]: m["probability"] for m in d["sample"]["modes"]}
         return d
-
-
-@dataclass
-class StepStats:
-    loss: float
-    active: int
 
 
 def _match_cells(sample: TrainingSample, device: torch.device) -> torch.Tensor:
@@ -95,14 +91,15 @@ def _stage1_terms(
     radius: float,
     mining: Mining,
     device: torch.device,
+    dtype: torch.dtype,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Triplet terms on raw group features, every group element aligned by the offsets."""
     n = len(sample.points0)
-    g0 = group_features_from_warps(
-        extractor, warp_group(sample.image0, sample.points0, grid), device
-    )
+    warps0 = warp_group(sample.image0, sample.points0, grid)
+    g0 = group_features_from_warps(extractor, warps0, device, dtype=dtype)
     points1 = np.concatenate([sample.points1, sample.grid1])
-    g1 = group_features_from_warps(extractor, warp_group(sample.image1, points1, grid), device)
+    warps1 = warp_group(sample.image1, points1, grid)
+    g1 = group_features_from_warps(extractor, warps1, device, dtype=dtype)
     anchors_src, positives, candidates = g0.permute(0, 2, 3, 1), g1[:n], g1[n:]
     positives = positives.permute(0, 2, 3, 1)  # (N, S, R, C)
     candidates = candidates.permute(0, 2, 3, 1)  # (G, S, R, C)
@@ -153,14 +150,27 @@ def _descriptor_terms(
     return d_pos2, (e0 - neg).pow(2).sum(-1), active
 
 
-def _stage2_terms(model: GIFTModel, sample: TrainingSample, radius, mining, device):
+def _stage2_terms(
+    model: GIFTModel,
+    sample: TrainingSample,
+    radius,
+    mining,
+    side_rng: np.random.Generator,
+    config: SampleConfig,
+    device,
+    dtype,
+):
+    """Descriptor triplet terms; ``detector`` windows are placed by simulated detections."""
     n = len(sample.points0)
+    sizes0 = angles0 = sizes1 = angles1 = None
+    if model.settings.window.mode == "detector":
+        det = simulate_detections(sample, config, side_rng)
+        sizes0, angles0, sizes1, angles1 = det.sizes0, det.angles0, det.sizes1, det.angles1
+    points1 = np.concatenate([sample.points1, sample.grid1])
+    g0 = model.window_features(sample.image0, sample.points0, sizes0, angles0, dtype=dtype)
+    g1 = model.window_features(sample.image1, points1, sizes1, angles1, dtype=dtype)
+    g0, g1 = g0.to(dtype), g1.to(dtype)
     with torch.no_grad():
-        warps0 = warp_group(sample.image0, sample.points0, model.grid)
-        g0 = group_features_from_warps(model.extractor, warps0, device)
-        points1 = np.concatenate([sample.points1, sample.grid1])
-        warps1 = warp_group(sample.image1, points1, model.grid)
-        g1 = group_features_from_warps(model.extractor, warps1, device)
         cand = model.embedder(g1[n:])
     e0, e1 = model.embedder(g0), model.embedder(g1[:n])
     return _descriptor_terms(
@@ -168,11 +178,11 @@ def _stage2_terms(model: GIFTModel, sample: TrainingSample, radius, mining, devi
     )
 
 
-def _vcnn_terms(model: VCNNModel, sample: TrainingSample, radius, mining, device):
+def _vcnn_terms(model: VCNNModel, sample: TrainingSample, radius, mining, device, dtype):
     n = len(sample.points0)
-    e0 = cnn_descriptors(model.extractor, sample.image0, sample.points0)
+    e0 = cnn_descriptors(model.extractor, sample.image0, sample.points0, dtype)
     both = cnn_descriptors(
-        model.extractor, sample.image1, np.concatenate([sample.points1, sample.grid1])
+        model.extractor, sample.image1, np.concatenate([sample.points1, sample.grid1]), dtype
     )
     e1, cand = both[:n], both[n:]
     return _descriptor_terms(
@@ -188,7 +198,7 @@ class _StageDescriptor:
         self._describe = describe
 
     def describe(self, image: np.ndarray, keypoints) -> np.ndarray:
-        return self._describe(image, keypoints.xy)
+        return self._describe(image, keypoints)
 
 
 class Trainer:
@@ -326,7 +336,9 @@ class Trainer:
                         index = int(rng.integers(len(self.pool)))
                         sample = make_sample(self.pool, index, cfg.sample, rng, grid_step)
                     mining_rng = torch.Generator().manual_seed(int(rng.integers(2**62)))
-                    p, n, a = terms_fn(sample, radius, (cfg.margin, cfg.mining, mining_rng))
+                    side_rng = np.random.default_rng([cfg.seed, stage_id, step, b, 1])
+                    mining = (cfg.margin, cfg.mining, mining_rng)
+                    p, n, a = terms_fn(sample, radius, mining, side_rng)
                     pos.append(p)
                     neg.append(n)
                     act.append(a)
@@ -391,6 +403,7 @@ class Trainer:
         cfg = self.config
         torch.manual_seed(cfg.seed)
         model = build_model(ARCHITECTURES[cfg.model]).to(self.device)
+        dtype = DTYPES[cfg.precision]
         atomic_write_text(self.run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2))
         atomic_write_text(
             self.run_dir / "data_list.txt", "\n".join(str(p) for p in self.image_paths) + "\n"
@@ -404,8 +417,8 @@ class Trainer:
                 model,
                 model.parameters(),
                 steps,
-                lambda s, r, m: _vcnn_terms(model, s, r, m, self.device),
-                lambda img, xy: describe_with_cnn(model.extractor, img, xy),
+                lambda s, r, m, _: _vcnn_terms(model, s, r, m, self.device, dtype),
+                lambda img, kp: describe_with_cnn(model.extractor, img, kp.xy, dtype),
                 resume,
             )
             self._finish_stage("vcnn", model)
@@ -420,8 +433,10 @@ class Trainer:
                     model.extractor,
                     model.extractor.parameters(),
                     cfg.stage1_steps,
-                    lambda s, r, m: _stage1_terms(model.extractor, s, GIFT_GRID, r, m, self.device),
-                    lambda img, xy: describe_with_cnn(model.extractor, img, xy),
+                    lambda s, r, m, _: _stage1_terms(
+                        model.extractor, s, GIFT_GRID, r, m, self.device, dtype
+                    ),
+                    lambda img, kp: describe_with_cnn(model.extractor, img, kp.xy, dtype),
                     resume,
                 )
                 self._finish_stage("stage1", model.extractor)
@@ -434,8 +449,10 @@ class Trainer:
                 model.embedder,
                 model.embedder.parameters(),
                 cfg.stage2_steps,
-                lambda s, r, m: _stage2_terms(model, s, r, m, self.device),
-                lambda img, xy: model.describe(img, xy),
+                lambda s, r, m, side: _stage2_terms(
+                    model, s, r, m, side, cfg.sample, self.device, dtype
+                ),
+                lambda img, kp: model.describe(img, kp.xy, kp.sizes, kp.angles, dtype=dtype),
                 resume,
             )
             self._finish_stage("stage2", model.embedder)

@@ -1,0 +1,138 @@
+"""Group windows: which part of the sampled group each keypoint's embedder sees.
+
+The embedder of a GIFT model reads a fixed-size grid of group features (5 scales x 5
+rotations for ``gift``). With the ``fixed`` window (the paper) that grid is the whole
+sampled group: image scales 1 .. 1/16 and rotations -90 .. 90 deg, the same for every
+keypoint. With the ``detector`` window the image is sampled over a deeper pyramid
+(``depth`` scales) and, for a non-cyclic embedder, the full circle of rotations; each
+keypoint's window then starts at the scale its detector measured and, where the
+embedder is not cyclic, is centred on the detector's orientation:
+
+- scale: start level ``clip(round(log2(size / reference_size) / log2(1 / step)), 0,
+  depth - S)``, with ``size`` OpenCV's keypoint diameter in px;
+- rotation: centre ``round(-angle / rotation_step)`` steps from 0 deg, with ``angle``
+  OpenCV's keypoint angle in degrees (positive angles in the group grid turn image
+  content clockwise, OpenCV's angle turns the other way: hence the sign).
+
+A keypoint without a measured scale or orientation (the grid detector, user points:
+``None``, a size <= 0 or an angle < 0) gets the fixed window's start: level 0, centre
+0 deg. A cyclic embedder (``gift-r``) is invariant to rotation shifts, so only its
+scale window moves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .group_sampling import GroupGrid, group_affine
+
+WINDOWS = ("fixed", "detector")
+
+
+@dataclass(frozen=True)
+class GroupWindow:
+    """How a model's embedder grid sits in the group it samples."""
+
+    mode: str = "fixed"
+    depth: int = 8
+    reference_size: float = 3.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in WINDOWS:
+            raise ValueError(f"unknown group window {self.mode!r}; choose from {list(WINDOWS)}")
+        if self.reference_size <= 0:
+            raise ValueError(f"reference_size must be > 0, got {self.reference_size}")
+
+    def to_dict(self) -> dict:
+        return {"mode": self.mode, "depth": self.depth, "reference_size": self.reference_size}
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> GroupWindow:
+        if not d:
+            return cls()
+        return cls(str(d["mode"]), int(d["depth"]), float(d["reference_size"]))
+
+    def sample_grid(self, embed: GroupGrid) -> GroupGrid:
+        """The group elements to warp the image by, for an embedder on ``embed``."""
+        if self.mode == "fixed":
+            return embed
+        if self.depth < embed.num_scales:
+            raise ValueError(f"window depth {self.depth} < the embedder's {embed.num_scales}")
+        rotations = embed.rotations_deg
+        if not embed.cyclic:
+            step = rotation_step(embed)
+            count = round(360.0 / step)
+            rotations = tuple(-180.0 + step * j for j in range(count))
+        return GroupGrid(self.depth, embed.scale_step, rotations, cyclic=True)
+
+
+def rotation_step(grid: GroupGrid) -> float:
+    """The even spacing of a grid's rotations in degrees (a window needs one)."""
+    steps = np.diff(np.asarray(grid.rotations_deg))
+    if len(steps) == 0 or not np.allclose(steps, steps[0]) or 360.0 % steps[0] > 1e-9:
+        raise ValueError(f"rotations {grid.rotations_deg} are not an even divisor of 360 deg")
+    return float(steps[0])
+
+
+def usable_depth(width: int, height: int, grid: GroupGrid, stride: int) -> int:
+    """How many of ``grid``'s scale levels give warps the CNN can still normalise."""
+    for level, scale in enumerate(grid.scales):
+        _, (w, h) = group_affine(width, height, scale, 0.0)
+        if (w // stride) * (h // stride) < 2:
+            return level
+    return grid.num_scales
+
+
+def window_starts(
+    window: GroupWindow,
+    embed: GroupGrid,
+    depth: int,
+    sizes: np.ndarray | None,
+    angles: np.ndarray | None,
+    count: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-keypoint (scale start, rotation start) indices into the sampled grid.
+
+    ``depth`` is the number of scale levels actually sampled (see :func:`usable_depth`).
+    """
+    scale_start = np.zeros(count, np.int64)
+    rot_start = np.zeros(count, np.int64)
+    if window.mode == "fixed":
+        return scale_start, rot_start
+    if sizes is not None:
+        sizes = np.asarray(sizes, np.float64)
+        measured = sizes > 0
+        octaves = np.log2(np.where(measured, sizes, 1.0) / window.reference_size)
+        levels = np.rint(octaves / np.log2(1.0 / embed.scale_step)).astype(np.int64)
+        scale_start = np.where(measured, np.clip(levels, 0, depth - embed.num_scales), 0)
+    if not embed.cyclic:
+        step = rotation_step(embed)
+        sampled = window.sample_grid(embed)
+        zero = sampled.rotations_deg.index(0.0)
+        centre = np.zeros(count, np.int64)
+        if angles is not None:
+            angles = np.asarray(angles, np.float64)
+            oriented = angles >= 0
+            centre = np.where(oriented, np.rint(-np.where(oriented, angles, 0.0) / step), 0)
+        half = embed.num_rotations // 2
+        rot_start = (zero + centre.astype(np.int64) - half) % sampled.num_rotations
+    return scale_start, rot_start
+
+
+def select_windows(
+    feats: torch.Tensor, scale_start: torch.Tensor, rot_start: torch.Tensor, embed: GroupGrid
+) -> torch.Tensor:
+    """Gather each keypoint's (S, R) window out of (N, C, S', R') sampled group features.
+
+    Rotations wrap around (the sampled grid covers the full circle); scale windows
+    never leave the sampled levels (the starts are clipped).
+    """
+    n, _, _, r_all = feats.shape
+    s_idx = scale_start[:, None] + torch.arange(embed.num_scales, device=feats.device)
+    r_idx = (rot_start[:, None] + torch.arange(embed.num_rotations, device=feats.device)) % r_all
+    rows = torch.arange(n, device=feats.device)[:, None, None]
+    picked = feats.permute(0, 2, 3, 1)[rows, s_idx[:, :, None], r_idx[:, None, :]]
+    return picked.permute(0, 3, 1, 2)

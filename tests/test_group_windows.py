@@ -1,0 +1,105 @@
+"""Group windows placed at the detected scale and orientation (giftcli/group_windows.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from conftest import make_texture
+from test_invariance import rotate_clockwise
+
+from giftcli.descriptors import make_descriptor
+from giftcli.detectors import DoGDetector, Keypoints
+from giftcli.group_sampling import GIFT_GRID, GIFT_R_GRID
+from giftcli.group_windows import GroupWindow, select_windows, usable_depth, window_starts
+
+DETECTOR = GroupWindow("detector", depth=8, reference_size=3.0)
+
+
+def test_fixed_window_is_the_embedder_grid():
+    assert GroupWindow().sample_grid(GIFT_GRID) == GIFT_GRID
+    starts = window_starts(GroupWindow(), GIFT_GRID, 5, np.array([40.0]), np.array([90.0]), 1)
+    assert [s.tolist() for s in starts] == [[0], [0]]
+
+
+def test_detector_window_samples_the_full_circle_deeper():
+    grid = DETECTOR.sample_grid(GIFT_GRID)
+    assert grid.num_scales == 8 and grid.cyclic
+    assert grid.rotations_deg == tuple(-180.0 + 45.0 * j for j in range(8))
+    # gift-r is already cyclic: only the pyramid gets deeper
+    assert DETECTOR.sample_grid(GIFT_R_GRID).rotations_deg == GIFT_R_GRID.rotations_deg
+
+
+def test_scale_start_follows_the_keypoint_size():
+    sizes = np.array([3.0, 6.0, 5.0, 12.0, 24.0, 96.0, 1.0, 0.0])
+    scale_start, _ = window_starts(DETECTOR, GIFT_GRID, 8, sizes, None, len(sizes))
+    # log2(size / 3) rounded, clipped to 0 .. 8 - 5; size 0 (not measured) -> 0
+    assert scale_start.tolist() == [0, 1, 1, 2, 3, 3, 0, 0]
+    # a shallower pyramid (small image) clips earlier
+    assert window_starts(DETECTOR, GIFT_GRID, 6, sizes, None, 8)[0].tolist() == [
+        0, 1, 1, 1, 1, 1, 0, 0
+    ]  # fmt: skip
+
+
+def test_rotation_window_is_centred_on_minus_the_angle():
+    angles = np.array([0.0, 90.0, 270.0, 180.0, 22.0, 23.0, -1.0])
+    _, rot_start = window_starts(DETECTOR, GIFT_GRID, 8, None, angles, len(angles))
+    # rotations -180 + 45 j: 0 deg is index 4; the window is centre - 2 .. centre + 2
+    centres = (rot_start + 2) % 8
+    assert centres.tolist() == [4, 2, 6, 0, 4, 3, 4]
+    # a cyclic embedder never moves its rotation window
+    _, cyclic = window_starts(DETECTOR, GIFT_R_GRID, 8, None, angles, len(angles))
+    assert not cyclic.any()
+
+
+def test_select_windows_gathers_the_right_elements():
+    n, c, s, r = 3, 2, 8, 8
+    feats = torch.arange(n * c * s * r, dtype=torch.float32).reshape(n, c, s, r)
+    scale_start = torch.tensor([0, 3, 1])
+    rot_start = torch.tensor([0, 6, 2])
+    out = select_windows(feats, scale_start, rot_start, GIFT_GRID)
+    assert out.shape == (n, c, 5, 5)
+    for i in range(n):
+        for a in range(5):
+            for b in range(5):
+                expected = feats[i, :, scale_start[i] + a, (rot_start[i] + b) % r]
+                torch.testing.assert_close(out[i, :, a, b], expected)
+
+
+def test_usable_depth_stops_where_the_cnn_cannot_normalise():
+    grid = DETECTOR.sample_grid(GIFT_GRID)
+    assert usable_depth(480, 360, grid, 2) == 8  # 1/128: 4x3 px -> 2x1 cells
+    assert usable_depth(100, 80, grid, 2) == 5  # 1/32: 3x2 px -> 1x1 cell
+
+
+@pytest.fixture(scope="module")
+def rotated_pair():
+    image = make_texture(240, 320, seed=3)
+    detector = DoGDetector(max_keypoints=400)
+    return image, detector.detect(image), detector
+
+
+def _matched(desc0, desc1, kp0: Keypoints, kp1: Keypoints, image, turns: int) -> float:
+    """Fraction of image-0 keypoints whose mutual NN in image 1 is their true match."""
+    _, moved = rotate_clockwise(image, kp0.xy.astype(np.float64), turns)
+    dist = np.linalg.norm(moved[:, None] - kp1.xy[None], axis=2)
+    sim = desc0 @ desc1.T
+    nn01, nn10 = sim.argmax(1), sim.argmax(0)
+    mutual = nn10[nn01] == np.arange(len(desc0))
+    correct = dist[np.arange(len(desc0)), nn01] < 1.5
+    return float((mutual & correct).mean())
+
+
+def test_detector_windows_follow_a_half_turn(random_weights_dir, rotated_pair):
+    """gift's half-circle embedder fails at 180 deg; centred on DoG's angle it does not."""
+    image, kp0, detector = rotated_pair
+    rotated, _ = rotate_clockwise(image, kp0.xy.astype(np.float64), 2)
+    kp1 = detector.detect(rotated)
+    scores = {}
+    for name in ("gift", "gift-dw"):
+        desc = make_descriptor(name, "cpu", random_weights_dir, precision="fp32")
+        d0, d1 = desc.describe(image, kp0), desc.describe(rotated, kp1)
+        scores[name] = _matched(d0, d1, kp0, kp1, image, 2)
+    # measured: gift-dw 0.935, gift 0.02 (seeded random weights, 400 DoG keypoints)
+    assert scores["gift-dw"] > 0.6
+    assert scores["gift"] < 0.2
