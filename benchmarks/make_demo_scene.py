@@ -18,13 +18,9 @@ import argparse
 import shutil
 from pathlib import Path
 
-import cv2
-import numpy as np
-
-from giftcli.atomic import atomic_write_bytes, atomic_write_text
+from giftcli.atomic import atomic_write_text
 from giftcli.images import read_image
-from giftcli.plane_scene import orbit_cameras, render_view, room_corner_quads
-from giftcli.pose_gt import write_colmap_model
+from giftcli.plane_scene import orbit_cameras, room_corner_quads, write_posed_scene
 
 TEXTURES = ("graf1.png", "leuvenA.jpg", "aero1.jpg", "board.jpg")
 """Back wall, side wall, floor, panel (files of opencv-doc's examples/data)."""
@@ -54,19 +50,9 @@ def render_scene(source: Path, output: Path, seed: int = 0) -> None:
         VIEWS, WIDTH, HEIGHT, FOCAL, max_roll_deg=MAX_ROLL_DEG, extension=".jpg"
     )
     quads = room_corner_quads(textures)
-    rng = np.random.default_rng(seed)
     if output.exists():
         shutil.rmtree(output)
-    (output / "images").mkdir(parents=True)
-    for camera in cameras:
-        view = render_view(quads, camera).astype(np.float32)
-        view += rng.normal(0.0, NOISE_SIGMA, view.shape).astype(np.float32)
-        bgr = cv2.cvtColor(np.clip(np.round(view), 0, 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
-        ok, data = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-        if not ok:
-            raise RuntimeError(f"could not encode {camera.name}")
-        atomic_write_bytes(output / "images" / camera.name, data.tobytes())
-    write_colmap_model(output / "sparse", cameras)
+    write_posed_scene(quads, cameras, output, NOISE_SIGMA, JPEG_QUALITY, seed)
     atomic_write_text(
         output / "README.md",
         README.format(

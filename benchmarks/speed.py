@@ -2,10 +2,13 @@
 
 Run by ``make bench`` (``python benchmarks/speed.py``). In one run, medians over
 ``--repeats`` runs of: the 25 group warps, the vanilla CNN over them (sampled at the
-keypoints), the same network run the authors' way (25 batch-1 passes of plain PyTorch
-modules: ``nn.InstanceNorm2d``, default NCHW layout), the group CNN, OpenCV SIFT
-detect+describe, and the machine's float32 matmul rate. The CNN's FLOPs are counted
-from its layer shapes. Weights are seeded random ones: speed does not depend on them.
+keypoints) in fp32 and bf16, the same network run the authors' way (25 batch-1 passes
+of plain PyTorch modules: ``nn.InstanceNorm2d``, default NCHW layout), the group CNN,
+the whole describe step of gift (fp32, bf16) and of gift-dw (detector windows: 8 scales
+x 8 rotations), OpenCV SIFT, and the machine's float32 matmul rate. The CNN's FLOPs are
+counted from its layer shapes. Weights are seeded random ones: speed does not depend on
+them. Then the folder throughput: whole ``gift extract`` processes (start-up included)
+over ``--folder-images`` 480x360 photos from data/ for gift fp32, gift bf16 and sift.
 
 Timings are wall-clock on a possibly shared machine: the load average is printed with
 them. docs/performance.md records a run.
@@ -21,7 +24,11 @@ import argparse
 import functools
 import operator
 import os
+import platform
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -36,9 +43,12 @@ from giftcli.group_sampling import GIFT_GRID, GroupWarps, warp_group
 from giftcli.images import read_image, to_gray
 from giftcli.models import build_model
 from giftcli.networks import InstanceNorm, VanillaCNN, l2_normalize, normalize_image
+from giftcli.precision import cpu_has_native_bf16
 from giftcli.weights import ARCHITECTURES
 
-IMAGE = Path(__file__).parent / "demo_scene" / "images" / "view00.jpg"
+ROOT = Path(__file__).resolve().parents[1]
+IMAGE = ROOT / "benchmarks" / "demo_scene" / "images" / "view00.jpg"
+FOLDER_SOURCE = ROOT / "data" / "train_images.txt"
 SIZE = (480, 360)
 NUM_KEYPOINTS = 1024
 GOAL = 0.75
@@ -99,10 +109,59 @@ def matmul_rates(repeats: int) -> dict[str, float]:
     return rates
 
 
+def cpu_description() -> str:
+    """The CPU model and its bf16-relevant flags (from /proc/cpuinfo where there is one)."""
+    model, flags = platform.processor() or platform.machine(), set()
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file():
+        for line in cpuinfo.read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                model = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+    wanted = ("avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+    present = ", ".join(f for f in wanted if f in flags) or "none of " + ", ".join(wanted)
+    return f"{model} ({present}; native bf16: {cpu_has_native_bf16()})"
+
+
+def folder_throughput(images: int, threads: int) -> dict[str, float]:
+    """Images/s of whole ``gift extract`` processes over ``images`` 480x360 photos."""
+    names = [n for n in FOLDER_SOURCE.read_text().split() if n][:images]
+    if len(names) < images:
+        raise SystemExit(f"{FOLDER_SOURCE}: {len(names)} images listed, {images} needed")
+    rates = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp) / "images"
+        folder.mkdir()
+        for i, name in enumerate(names):
+            photo = cv2.resize(read_image(ROOT / "data" / "wallpapers" / name), SIZE)
+            cv2.imwrite(str(folder / f"{i:03d}.jpg"), cv2.cvtColor(photo, cv2.COLOR_RGB2BGR))
+        env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+        for label, options in (
+            ("gift fp32", ["--descriptor", "gift", "--precision", "fp32"]),
+            ("gift bf16", ["--descriptor", "gift", "--precision", "bf16"]),
+            ("sift", ["--descriptor", "sift"]),
+        ):
+            out = Path(tmp) / f"{label.replace(' ', '-')}.h5"
+            command = [sys.executable, "-m", "giftcli", "extract", str(folder), "-o", str(out)]
+            start = time.perf_counter()
+            subprocess.run(
+                [*command, "--max-keypoints", str(NUM_KEYPOINTS), "-q", *options],
+                check=True,
+                env=env,
+            )
+            rates[label] = len(names) / (time.perf_counter() - start)
+    return rates
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2, help="torch/OpenCV threads")
     parser.add_argument("--repeats", type=int, default=7, help="timed runs per stage")
+    parser.add_argument(
+        "--folder-images", type=int, default=52, help="photos for the folder throughput (0: skip)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(args.threads)
@@ -112,9 +171,12 @@ def main() -> None:
     keypoints = DoGDetector(max_keypoints=NUM_KEYPOINTS).detect(image).xy
     if len(keypoints) < NUM_KEYPOINTS:
         raise SystemExit(f"{IMAGE}: only {len(keypoints)} DoG keypoints, {NUM_KEYPOINTS} needed")
+    dog = DoGDetector(max_keypoints=NUM_KEYPOINTS).detect(image)
     torch.manual_seed(0)
     model = build_model(ARCHITECTURES["gift"]).eval()
+    windowed = build_model(ARCHITECTURES["gift-dw"]).eval()
     cnn = model.extractor
+    bf16 = torch.bfloat16
     warps = warp_group(image, keypoints, GIFT_GRID)
     flops = cnn_flops(cnn, [img.shape[:2] for img in warps.images])
 
@@ -129,6 +191,9 @@ def main() -> None:
             "CNN, gift (same-size warps batched)": timed(
                 lambda: group_features_from_warps(cnn, warps, CPU), args.repeats
             ),
+            "CNN, gift, bf16": timed(
+                lambda: group_features_from_warps(cnn, warps, CPU, dtype=bf16), args.repeats
+            ),
             "CNN, gift, 25 batch-1 passes": timed(
                 lambda: group_features_from_warps(cnn, warps, CPU, batched=False), args.repeats
             ),
@@ -136,7 +201,19 @@ def main() -> None:
                 lambda: reference_features(cnn, warps), args.repeats
             ),
             "group CNN + bilinear pooling": timed(lambda: model.embedder(feats), args.repeats),
-            "gift describe, total": timed(lambda: model.describe(image, keypoints), args.repeats),
+            "group CNN + bilinear pooling, bf16": timed(
+                lambda: model.embedder(feats.to(bf16)), args.repeats
+            ),
+            "gift describe, total, fp32": timed(
+                lambda: model.describe(image, keypoints), args.repeats
+            ),
+            "gift describe, total, bf16": timed(
+                lambda: model.describe(image, keypoints, dtype=bf16), args.repeats
+            ),
+            "gift-dw describe (8x8 group), bf16": timed(
+                lambda: windowed.describe(image, dog.xy, dog.sizes, dog.angles, dtype=bf16),
+                args.repeats,
+            ),
         }
     sift = cv2.SIFT_create(nfeatures=NUM_KEYPOINTS)
     gray = to_gray(image)
@@ -145,6 +222,7 @@ def main() -> None:
     )
     rates = matmul_rates(args.repeats)
     matmul = max(rates.values())
+    throughput = folder_throughput(args.folder_images, args.threads) if args.folder_images else {}
     load_after = os.getloadavg()[0]
 
     print(
@@ -152,6 +230,7 @@ def main() -> None:
         f"{args.threads} threads, torch {torch.__version__}, median (min) of {args.repeats}"
     )
     env = ", ".join(f"{k}={os.environ.get(k, '')}" for k in ENV_KEYS)
+    print(f"  CPU: {cpu_description()}")
     print(f"  {env}, load average {load_before:.1f} -> {load_after:.1f}")
     for name, (median, best) in rows.items():
         print(f"  {name:<42} {1e3 * median:8.1f} ms  ({1e3 * best:7.1f})")
@@ -168,6 +247,17 @@ def main() -> None:
         f"{ref_median / cnn_median:.2f}x the naive reference, whose output differs by "
         f"{max_diff:.1e} at most"
     )
+    fp32_total = rows["gift describe, total, fp32"][0]
+    bf16_total = rows["gift describe, total, bf16"][0]
+    print(
+        f"bf16 describe: {1e3 * bf16_total:.0f} ms = {bf16_total / fp32_total:.2f} of fp32 "
+        "(bars: AMX <= 0.33 and <= 150 ms; AVX-512-BF16 only <= 0.67)"
+    )
+    for label, rate in throughput.items():
+        print(
+            f"folder throughput, gift extract ({args.folder_images} photos 480x360, "
+            f"{NUM_KEYPOINTS} DoG, whole process), {label}: {rate:.2f} images/s"
+        )
 
 
 if __name__ == "__main__":

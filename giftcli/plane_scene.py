@@ -11,12 +11,15 @@ whose pixel-centre coordinates are the COLMAP coordinates minus 0.5.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 
-from .pose_gt import PosedImage, pinhole
+from .atomic import atomic_write_bytes
+from .pose_gt import PosedImage, pinhole, write_colmap_model
 
 
 @dataclass(frozen=True)
@@ -127,18 +130,48 @@ def orbit_cameras(
     max_roll_deg: float = 0.0,
     prefix: str = "view",
     extension: str = ".png",
+    rolls_deg: Sequence[float] | None = None,
 ) -> list[PosedImage]:
     """``count`` cameras on an arc of half-width ``spread`` around the origin, all
     looking at ``target``, with small height changes (so the views are not coplanar)
     and a roll about the optical axis from ``-max_roll_deg`` to ``+max_roll_deg``.
+
+    ``rolls_deg`` (view i rolled by ``rolls_deg[i]``) replaces the alternating roll.
     """
+    if rolls_deg is not None and len(rolls_deg) != count:
+        raise ValueError(f"rolls_deg has {len(rolls_deg)} values for {count} cameras")
     K = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1.0]])
     cameras = []
     for i, a in enumerate(np.linspace(-1.0, 1.0, count)):
         center = np.array([spread * a, 0.15 * np.sin(3.0 * a), 0.4 * (1 - a * a)])
         R, _ = look_at(center, target)
-        roll = np.radians(max_roll_deg * a * (-1) ** i)
+        roll_deg = rolls_deg[i] if rolls_deg is not None else max_roll_deg * a * (-1) ** i
+        roll = np.radians(roll_deg)
         c, s = np.cos(roll), np.sin(roll)
         R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]) @ R
         cameras.append(pinhole(f"{prefix}{i:02d}{extension}", K, R, -R @ center, width, height))
     return cameras
+
+
+def write_posed_scene(
+    quads: list[TexturedQuad],
+    cameras: list[PosedImage],
+    output: Path,
+    noise_sigma: float = 1.5,
+    jpeg_quality: int = 92,
+    seed: int = 0,
+) -> None:
+    """Render every camera's view into ``output/images`` (JPEG, Gaussian sensor noise of
+    ``noise_sigma`` grey levels before compression) and the cameras as a COLMAP text
+    model into ``output/sparse``: a posed sequence for ``gift pose-eval``."""
+    rng = np.random.default_rng(seed)
+    (output / "images").mkdir(parents=True, exist_ok=True)
+    for camera in cameras:
+        view = render_view(quads, camera).astype(np.float32)
+        view += rng.normal(0.0, noise_sigma, view.shape).astype(np.float32)
+        bgr = cv2.cvtColor(np.clip(np.round(view), 0, 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
+        ok, data = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+        if not ok:
+            raise RuntimeError(f"could not encode {camera.name}")
+        atomic_write_bytes(output / "images" / camera.name, data.tobytes())
+    write_colmap_model(output / "sparse", cameras)

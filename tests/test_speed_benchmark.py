@@ -14,12 +14,13 @@ SCRIPT = Path(__file__).parents[1] / "benchmarks" / "speed.py"
 @pytest.mark.slow
 def test_speed_benchmark_reports_every_stage():
     result = subprocess.run(
-        [sys.executable, str(SCRIPT), "--repeats", "1", "--threads", "1"],
+        [sys.executable, str(SCRIPT), "--repeats", "1", "--threads", "1", "--folder-images", "0"],
         capture_output=True,
         text=True,
         timeout=600,
         check=True,
     )
-    for row in ("warps (25", "CNN, gift", "naive reference", "group CNN", "OpenCV SIFT", "matmul"):
+    rows = ("warps (25", "CNN, gift", "naive reference", "group CNN", "OpenCV SIFT", "matmul")
+    for row in (*rows, "CNN, gift, bf16", "gift-dw describe", "bf16 describe:", "CPU: "):
         assert row in result.stdout
     assert "CNN stage: 87.3 GFLOP per image" in result.stdout
