@@ -1,12 +1,17 @@
 """COLMAP databases (pycolmap 4.2.1): importing gift features and matches, and working
 on a database directly (``gift extract --colmap-db``, ``gift match --colmap-db``).
 
+A database is written in schema 3 (COLMAP 3.x's tables, the default for new ones) or 4
+(pycolmap 4.x's); :mod:`giftcli.colmap_schema` says which one a database has and how a
+schema-3 database keeps its tables although it is worked on with pycolmap 4.x.
+
 What gets written, as COLMAP's own importer does it:
 
 - a camera per image from its size (model ``SIMPLE_RADIAL`` unless told otherwise,
   focal length from the image's EXIF when there is one, else 1.2 x the longer side),
   one shared camera with ``single_camera``, or known intrinsics from a file;
-- one rig per camera (the camera is its reference sensor) and one frame per image;
+- one rig per camera (the camera is its reference sensor) and one frame per image
+  (schema 4 only: COLMAP 3.x has neither);
 - keypoints shifted by +0.5: COLMAP puts the centre of the top-left pixel at
   (0.5, 0.5), gift (like hloc and OpenCV) at (0, 0);
 - matches without the -1 entries, and two-view geometries verified by COLMAP's
@@ -15,8 +20,9 @@ What gets written, as COLMAP's own importer does it:
 
 Descriptors (only by the database sink): SIFT as COLMAP's own uint8,
 ``clip(round(512 x), 0, 255)``, which COLMAP's matchers accept; learned float
-descriptors as raw float32 bytes with type UNDEFINED, which gift reads back and
-COLMAP's matchers refuse (match them with ``gift match --colmap-db``). The
+descriptors as raw float32 bytes (type UNDEFINED in schema 4, which has a type
+column), which gift reads back and COLMAP's matchers cannot use (match them with
+``gift match --colmap-db``); the provenance says which descriptor is stored. The
 provenance attributes of a gift features file are kept in an extra table
 ``gift_attributes`` that COLMAP ignores.
 
@@ -35,6 +41,16 @@ from pathlib import Path
 
 import numpy as np
 
+from .colmap_schema import (
+    DEFAULT_SCHEMA,
+    ColmapError,
+    create_schema3,
+    read_schema,
+    remove_database,
+    replace_database,
+    resolve_schema,
+    rewrite_as_schema3,
+)
 from .extraction import ImageFeatures
 from .h5io import Features, OutputMismatchError, read_attrs, read_features
 from .match_features import (
@@ -55,10 +71,8 @@ DEFAULT_CAMERA_MODEL = "SIMPLE_RADIAL"
 CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 DEFAULT_FOCAL_FACTOR = 1.2
 """COLMAP's default focal length, in units of the longer image side, without EXIF."""
-
-
-class ColmapError(ValueError):
-    """A database or intrinsics file that cannot be used; the message names the file."""
+SIFT_BYTES = 128
+"""Width of a COLMAP SIFT descriptor row (uint8)."""
 
 
 # --- provenance table -----------------------------------------------------------------
@@ -94,19 +108,6 @@ def _write_db_attrs(database: Path, attrs: dict) -> None:
             f"INSERT OR REPLACE INTO {ATTRS_TABLE} (key, value) VALUES (?, ?)",
             [(k, json.dumps(v)) for k, v in attrs.items() if v is not None],
         )
-
-
-def _remove_database(path: Path) -> None:
-    """Delete a database file with its SQLite write-ahead log and shared-memory files."""
-    for suffix in ("", "-wal", "-shm", "-journal"):
-        Path(f"{path}{suffix}").unlink(missing_ok=True)
-
-
-def _replace_database(source: Path, target: Path) -> None:
-    """Move a closed database over ``target``; a stale log of the old one must not stay."""
-    for suffix in ("-wal", "-shm", "-journal"):
-        Path(f"{target}{suffix}").unlink(missing_ok=True)
-    os.replace(source, target)
 
 
 # --- cameras --------------------------------------------------------------------------
@@ -219,19 +220,24 @@ def encode_descriptors(descriptor: str, descriptors: np.ndarray):
     return pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.UNDEFINED, data)
 
 
-def decode_descriptors(stored) -> np.ndarray:
-    """``pycolmap.FeatureDescriptors`` written by :func:`encode_descriptors` (or by
-    COLMAP's SIFT) -> (N, D) float32; SIFT comes back L2-normalised.
-    """
-    import pycolmap
+def decode_descriptors(descriptor: str, stored) -> np.ndarray:
+    """``pycolmap.FeatureDescriptors`` of ``descriptor`` (the provenance's name; ``sift``
+    for COLMAP's own), as :func:`encode_descriptors` wrote them -> (N, D) float32; SIFT
+    comes back L2-normalised. Decoded by name, not by the stored type: a schema-3
+    database has no type column (pycolmap reads every row there as SIFT).
 
+    Raises:
+        ColmapError: rows of a width that ``descriptor`` cannot have (no file named).
+    """
     data = np.asarray(stored.data)
-    if stored.type == pycolmap.FeatureExtractorType.SIFT:
+    if descriptor == "sift":
+        if data.shape[1] != SIFT_BYTES:
+            raise ColmapError(f"SIFT descriptors of {data.shape[1]} bytes, not {SIFT_BYTES}")
         desc = data.astype(np.float32) / 512.0
         return desc / np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
-    if stored.type == pycolmap.FeatureExtractorType.UNDEFINED and data.shape[1] % 4 == 0:
-        return np.ascontiguousarray(data).view(np.float32).reshape(len(data), -1).copy()
-    raise ColmapError(f"descriptors of type {stored.type} are not ones gift can read")
+    if data.shape[1] % 4:
+        raise ColmapError(f"{descriptor} descriptors of {data.shape[1]} bytes, not float32 rows")
+    return np.ascontiguousarray(data).view(np.float32).reshape(len(data), -1).copy()
 
 
 # --- gift extract --colmap-db ---------------------------------------------------------------
@@ -244,13 +250,21 @@ class ColmapFeatureSink:
     transaction, so a crash never leaves half an image and a rerun resumes. An image
     already in the database without features (e.g. from COLMAP's own import) keeps
     its camera. With ``overwrite``, a fresh database is built beside the old one and
-    replaces it on :meth:`close`.
+    replaces it on :meth:`close`. A new database gets the tables of ``schema``; work on
+    a schema-3 one inside :func:`giftcli.colmap_schema.schema_kept`.
 
     Raises:
         OutputMismatchError: the database holds features made with other settings.
     """
 
-    def __init__(self, db_path: Path, image_dir: Path, attrs: dict, overwrite: bool = False):
+    def __init__(
+        self,
+        db_path: Path,
+        image_dir: Path,
+        attrs: dict,
+        overwrite: bool = False,
+        schema: int = DEFAULT_SCHEMA,
+    ):
         import pycolmap
 
         self.path = Path(db_path)
@@ -258,9 +272,11 @@ class ColmapFeatureSink:
         self.attrs = dict(attrs)
         self.work = self.path.with_name(self.path.name + ".overwrite") if overwrite else self.path
         if overwrite:
-            _remove_database(self.work)  # a crashed earlier --overwrite run
-        if self.work.exists():
+            remove_database(self.work)  # a crashed earlier --overwrite run
+        if read_schema(self.work) is not None:
             self._check_resumable(read_db_attrs(self.work))
+        elif schema == 3:
+            create_schema3(self.work)
         _write_db_attrs(self.work, self.attrs)  # before pycolmap opens it (see above)
         self.db = pycolmap.Database.open(str(self.work))
 
@@ -309,7 +325,7 @@ class ColmapFeatureSink:
     def close(self) -> None:
         self.db.close()
         if self.work != self.path:
-            _replace_database(self.work, self.path)
+            replace_database(self.work, self.path)
 
 
 # --- gift match --colmap-db ---------------------------------------------------------------
@@ -333,11 +349,13 @@ def open_database(database: Path):
 
 
 class ColmapFeatureSource:
-    """Features read back from a database written by ``gift extract --colmap-db`` (or
-    holding COLMAP's own SIFT descriptors).
+    """Features read back from a database written by ``gift extract --colmap-db``, or
+    one holding COLMAP's own SIFT (``colmap feature_extractor``, 3.x or 4.x). Work on a
+    schema-3 database inside :func:`giftcli.colmap_schema.schema_kept`.
 
     Raises:
-        ColmapError: missing database, or one without descriptors gift can read.
+        ColmapError: missing database, or one without descriptors gift can read (the
+            message names its schema and COLMAP version).
     """
 
     def __init__(self, database: Path) -> None:
@@ -346,6 +364,7 @@ class ColmapFeatureSource:
         self.path = Path(database)
         if not self.path.is_file():
             raise ColmapError(f"{self.path}: no such database")
+        found = read_schema(self.path)  # before pycolmap opens (and upgrades) it
         self.attrs = read_db_attrs(self.path)  # before pycolmap opens it (see above)
         self.db = open_database(self.path)
         self._images = {
@@ -358,12 +377,18 @@ class ColmapFeatureSource:
             stored = None
             if first is not None and self.db.exists_descriptors(first.image_id):
                 stored = self.db.read_descriptors(first.image_id)
-            if stored is None or stored.type != pycolmap.FeatureExtractorType.SIFT:
+            if (
+                stored is None
+                or stored.type != pycolmap.FeatureExtractorType.SIFT
+                or np.asarray(stored.data).shape[1] != SIFT_BYTES
+            ):
+                self.db.close()
                 raise ColmapError(
-                    f"{self.path}: no descriptors gift can match "
-                    "(write them with `gift extract --colmap-db`)"
+                    f"{self.path}: no descriptors gift can match in this "
+                    f"{found or 'empty'} database: gift reads COLMAP's SIFT "
+                    f"(uint8, {SIFT_BYTES} per keypoint) and what `gift extract --colmap-db` wrote"
                 )
-            self.attrs = {"descriptor": "sift", "descriptor_dim": 128}
+            self.attrs = {"descriptor": "sift", "descriptor_dim": SIFT_BYTES}
 
     def names(self) -> list[str]:
         return sorted(self._images)
@@ -381,7 +406,12 @@ class ColmapFeatureSource:
         keypoints = np.asarray(self.db.read_keypoints(image.image_id), np.float32)[:, :2] - 0.5
         if not self.db.exists_descriptors(image.image_id):
             raise ColmapError(f"{self.path}: image {name!r} has keypoints but no descriptors")
-        descriptors = decode_descriptors(self.db.read_descriptors(image.image_id))
+        try:
+            descriptors = decode_descriptors(
+                self.attrs["descriptor"], self.db.read_descriptors(image.image_id)
+            )
+        except ColmapError as e:
+            raise ColmapError(f"{self.path}: image {name!r}: {e}") from e
         if len(descriptors) != len(keypoints):
             raise ColmapError(
                 f"{self.path}: image {name!r} has {len(keypoints)} keypoints "
@@ -440,6 +470,8 @@ class ColmapMatchSink:
         keypoint_counts: ``{name: number of keypoints}`` of every image to be matched,
             from the feature source; each must be in the database with that many.
 
+    Work on a schema-3 database inside :func:`giftcli.colmap_schema.schema_kept`.
+
     Raises:
         MatchInputError: images missing from the database or with other keypoints.
     """
@@ -453,6 +485,13 @@ class ColmapMatchSink:
         self.path = Path(database)
         self.verification = verification
         self.db = open_database(self.path)
+        try:
+            self.ids = self._check_keypoints(keypoint_counts)
+        except MatchInputError:
+            self.db.close()
+            raise
+
+    def _check_keypoints(self, keypoint_counts: dict[str, int]) -> dict[str, int]:
         images = {image.name: image.image_id for image in self.db.read_all_images()}
         missing = sorted(n for n in keypoint_counts if n not in images)
         if missing:
@@ -470,7 +509,7 @@ class ColmapMatchSink:
                 f"{self.path}: keypoints differ from the features being matched: "
                 + ", ".join(differ[:10])
             )
-        self.ids = images
+        return images
 
     def is_done(self, name0: str, name1: str) -> bool:
         return self.db.exists_matches(self.ids[name0], self.ids[name1])
@@ -550,6 +589,7 @@ def import_colmap(
     pairs: list[Pair] | None = None,
     verification: VerificationOptions = VerificationOptions(),
     overwrite: bool = False,
+    schema: int = DEFAULT_SCHEMA,
 ) -> ImportReport:
     """Write features and matches into a new COLMAP database, then verify the pairs.
 
@@ -565,6 +605,7 @@ def import_colmap(
         intrinsics: known cameras (:func:`read_intrinsics`); they override the others.
         pairs: the pairs to import (default: every pair in ``matches``).
         overwrite: replace an existing database.
+        schema: 3 (COLMAP 3.x's tables) or 4 (pycolmap 4.x's); see :mod:`giftcli.colmap_schema`.
 
     Raises:
         ColmapError, MatchInputError: bad or inconsistent input (nothing written).
@@ -572,6 +613,7 @@ def import_colmap(
     import pycolmap
 
     database = Path(database)
+    schema = resolve_schema(database, schema, overwrite=True)  # a new database: checks the choice
     if database.exists() and not overwrite:
         raise ColmapError(f"{database}: already exists; pass --overwrite to replace it")
     source = H5FeatureSource(features)
@@ -592,7 +634,7 @@ def import_colmap(
     cameras = _cameras_for(features, sizes, image_dir, camera_model, single_camera, intrinsics)
 
     tmp = database.with_name(f"{database.name}.tmp-{os.getpid()}")
-    _remove_database(tmp)
+    remove_database(tmp)
     try:
         with pycolmap.Database.open(str(tmp)) as db, pycolmap.DatabaseTransaction(db):
             written: dict[int, tuple[int, int]] = {}
@@ -616,7 +658,9 @@ def import_colmap(
                 num_verified_pairs=db.num_verified_image_pairs(),
                 num_inlier_matches=db.num_inlier_matches(),
             )
-        _replace_database(tmp, database)
+        if schema == 3:
+            rewrite_as_schema3(tmp)
+        replace_database(tmp, database)
     finally:
-        _remove_database(tmp)
+        remove_database(tmp)
     return report

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .colmap_db import open_database
+from .colmap_schema import schema_kept
 
 logger = logging.getLogger("giftcli")
 
@@ -49,7 +50,8 @@ def reconstruct(
     """Run incremental mapping on a verified database and write the largest model.
 
     Args:
-        database: a COLMAP database with keypoints and verified two-view geometries.
+        database: a COLMAP database with keypoints and verified two-view geometries
+            (schema 3 or 4, which it keeps).
         image_dir: the images (only read for point colours; may lack some).
         output: folder for the model (``cameras``, ``images``, ``points3D``, ``rigs``,
             ``frames``; ``.bin``, or ``.txt`` with ``text``).
@@ -68,42 +70,43 @@ def reconstruct(
     database, output = Path(database), Path(output)
     if output.exists() and any(output.iterdir()) and not overwrite:
         raise ReconstructionError(f"{output}: exists and is not empty; pass --overwrite")
-    with open_database(database) as db:
-        num_images = db.num_images()
-        num_verified = db.num_verified_image_pairs()
-        names = {image.image_id: image.name for image in db.read_all_images()}
-    if num_verified == 0:
-        raise ReconstructionError(
-            f"{database}: no verified image pairs (import matches with `gift import-colmap` "
-            "or `gift match --colmap-db` first)"
-        )
-    options = pycolmap.IncrementalPipelineOptions()
-    options.num_threads = num_threads
-    options.min_model_size = min_model_size
-    options.random_seed = random_seed
-    options.ba_refine_focal_length = refine_intrinsics
-    options.ba_refine_extra_params = refine_intrinsics
-
-    work = output.with_name(f"{output.name}.tmp-{os.getpid()}")
-    shutil.rmtree(work, ignore_errors=True)
-    work.mkdir(parents=True)
-    try:
-        models = pycolmap.incremental_mapping(str(database), str(image_dir), str(work), options)
-        if not models:
+    with schema_kept(database):  # mapping opens it: a schema-3 database keeps its tables
+        with open_database(database) as db:
+            num_images = db.num_images()
+            num_verified = db.num_verified_image_pairs()
+            names = {image.image_id: image.name for image in db.read_all_images()}
+        if num_verified == 0:
             raise ReconstructionError(
-                f"{database}: the mapper found no model of >= {min_model_size} images "
-                f"({num_verified} verified pairs); try more matches or pairs"
+                f"{database}: no verified image pairs (import matches with `gift import-colmap` "
+                "or `gift match --colmap-db` first)"
             )
-        best = max(models, key=lambda k: models[k].num_reg_images())
-        rec = models[best]
-        final = work / "model"
-        final.mkdir()
-        (rec.write_text if text else rec.write_binary)(str(final))
-        if output.exists():
-            shutil.rmtree(output)
-        os.replace(final, output)
-    finally:
+        options = pycolmap.IncrementalPipelineOptions()
+        options.num_threads = num_threads
+        options.min_model_size = min_model_size
+        options.random_seed = random_seed
+        options.ba_refine_focal_length = refine_intrinsics
+        options.ba_refine_extra_params = refine_intrinsics
+
+        work = output.with_name(f"{output.name}.tmp-{os.getpid()}")
         shutil.rmtree(work, ignore_errors=True)
+        work.mkdir(parents=True)
+        try:
+            models = pycolmap.incremental_mapping(str(database), str(image_dir), str(work), options)
+            if not models:
+                raise ReconstructionError(
+                    f"{database}: the mapper found no model of >= {min_model_size} images "
+                    f"({num_verified} verified pairs); try more matches or pairs"
+                )
+            best = max(models, key=lambda k: models[k].num_reg_images())
+            rec = models[best]
+            final = work / "model"
+            final.mkdir()
+            (rec.write_text if text else rec.write_binary)(str(final))
+            if output.exists():
+                shutil.rmtree(output)
+            os.replace(final, output)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
     registered = {image.name for image in rec.images.values() if image.has_pose}
     report = ReconstructionReport(
         output=output,

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sqlite3
 import zlib
 from pathlib import Path
 
@@ -63,6 +65,64 @@ def centroid_near(image: np.ndarray, xy: np.ndarray, radius: int = 8) -> np.ndar
     win = gray[y0 - radius : y0 + radius + 1, x0 - radius : x0 + radius + 1]
     ys, xs = np.mgrid[y0 - radius : y0 + radius + 1, x0 - radius : x0 + radius + 1]
     return np.array([(win * xs).sum(), (win * ys).sum()]) / win.sum()
+
+
+def align_to_truth(estimated: dict, truth: dict) -> tuple[np.ndarray, float, np.ndarray]:
+    """Similarity (R, s, t) with centre_est ~ s R centre_true + t (rotations from all cameras)."""
+    names = sorted(truth)
+    M = sum(truth[n].R.T @ estimated[n].R for n in names)  # = sum R_world^T, up to noise
+    U, _, Vt = np.linalg.svd(M)
+    R_world = (U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt).T
+    a = np.array([R_world @ truth[n].center for n in names])
+    b = np.array([estimated[n].center for n in names])
+    a0, b0 = a - a.mean(0), b - b.mean(0)
+    s = (a0 * b0).sum() / (a0**2).sum()
+    return R_world, s, b.mean(0) - s * a.mean(0)
+
+
+def rotation_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def pose_errors(estimated: dict, truth: dict) -> dict[str, tuple[float, float]]:
+    """``{name: (rotation error in degrees, camera-centre error)}`` of a reconstruction
+    against the true poses (both ``{name: PosedImage}``) after the similarity alignment;
+    centre errors are in units of the largest extent of the true camera centres."""
+    R_world, s, t = align_to_truth(estimated, truth)
+    extent = np.ptp(np.array([c.center for c in truth.values()]), axis=0).max()
+    return {
+        name: (
+            rotation_deg(estimated[name].R @ R_world @ true.R.T),
+            float(np.linalg.norm(s * R_world @ true.center + t - estimated[name].center) / s)
+            / extent,
+        )
+        for name, true in truth.items()
+    }
+
+
+COLMAP3_TABLES = {"cameras", "images", "keypoints", "descriptors", "matches", "two_view_geometries"}
+
+
+def database_tables(path: Path) -> dict[str, list[str]]:
+    """``{table: column names}`` of an SQLite file (SQLite's own bookkeeping left out)."""
+    with contextlib.closing(sqlite3.connect(path)) as con:
+        names = [n for (n,) in con.execute("SELECT name FROM sqlite_master WHERE type='table'")]
+        return {
+            name: [row[1] for row in con.execute(f"PRAGMA table_info({name})")]
+            for name in names
+            if name != "sqlite_sequence"
+        }
+
+
+def has_only_colmap3_tables(path: Path) -> bool:
+    """COLMAP 3.x's tables (and gift's provenance) and nothing pycolmap 4.x adds to them."""
+    tables = database_tables(path)
+    tables.pop("gift_attributes", None)
+    return (
+        set(tables) == COLMAP3_TABLES
+        and "type" not in tables["descriptors"]
+        and "camera1" not in tables["two_view_geometries"]
+    )
 
 
 def write_image(path: Path, image: np.ndarray) -> Path:

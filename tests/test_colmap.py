@@ -9,6 +9,7 @@ import h5py
 import numpy as np
 import pycolmap
 import pytest
+from conftest import database_tables, has_only_colmap3_tables
 
 from giftcli.colmap_db import (
     ColmapError,
@@ -18,6 +19,7 @@ from giftcli.colmap_db import (
     import_colmap,
     read_intrinsics,
 )
+from giftcli.colmap_schema import read_schema, schema_kept
 from giftcli.descriptors import make_descriptor
 from giftcli.detectors import make_detector
 from giftcli.extraction import extract_features, provenance
@@ -47,26 +49,32 @@ def write_intrinsics_file(path, cameras):
     return path
 
 
-def test_import_writes_what_colmaps_importer_writes(posed_scene, scene_matches, tmp_path):
+@pytest.mark.parametrize("schema", [3, 4])
+def test_import_writes_what_colmaps_importer_writes(posed_scene, scene_matches, tmp_path, schema):
     features, matches = scene_matches
     truth = read_colmap_model(posed_scene / "sparse")
     intrinsics = write_intrinsics_file(tmp_path / "intrinsics.txt", truth)
     database = tmp_path / "db.db"
     report = import_colmap(
-        features, matches, database, posed_scene / "images", intrinsics=intrinsics
+        features, matches, database, posed_scene / "images", intrinsics=intrinsics, schema=schema
     )
     assert (report.num_images, report.num_pairs) == (5, 10)
     assert report.num_verified_pairs == 10 and report.num_inlier_matches > 0.8 * report.num_matches
+    assert has_only_colmap3_tables(database) == (schema == 3)
+    assert read_schema(database).schema == schema
     with pycolmap.Database.open(str(database)) as db:
         images = {im.name: im for im in db.read_all_images()}
         assert sorted(images) == sorted(truth)
         cameras = {c.camera_id: c for c in db.read_all_cameras()}
         rigs, frames = db.read_all_rigs(), db.read_all_frames()
-        assert len(cameras) == len(rigs) == len(frames) == 5
-        assert {r.ref_sensor_id.id for r in rigs} == set(cameras)
-        assert sorted(list(f.data_ids)[0].id for f in frames) == sorted(
-            im.image_id for im in images.values()
-        )
+        if schema == 4:
+            assert len(cameras) == len(rigs) == len(frames) == 5
+            assert {r.ref_sensor_id.id for r in rigs} == set(cameras)
+            assert sorted(list(f.data_ids)[0].id for f in frames) == sorted(
+                im.image_id for im in images.values()
+            )
+        else:  # COLMAP 3.x has neither; pycolmap's mapper makes trivial ones
+            assert len(cameras) == 5 and rigs == frames == []
         for name, image in images.items():
             camera = cameras[image.camera_id]
             assert camera.model_name == "PINHOLE" and camera.has_prior_focal_length
@@ -98,7 +106,13 @@ def test_default_and_single_cameras(scene_matches, tmp_path):
         configs = {g.config for g in db.read_two_view_geometries()[1]}
         assert configs and UNDEFINED not in configs and CALIBRATED not in configs
     import_colmap(
-        features, matches, database, camera_model="PINHOLE", single_camera=True, overwrite=True
+        features,
+        matches,
+        database,
+        camera_model="PINHOLE",
+        single_camera=True,
+        overwrite=True,
+        schema=4,
     )
     with pycolmap.Database.open(str(database)) as db:
         assert db.num_cameras() == 1 and db.num_rigs() == 1 and db.num_frames() == 5
@@ -140,15 +154,26 @@ def extract_into(sink, image_dir, descriptor):
     return extract_features(image_dir, sink, detector, descriptor)
 
 
+def extract_in_schema(database, images, descriptor, schema):
+    """``gift extract --colmap-db DATABASE --colmap-schema SCHEMA`` (300 DoG keypoints)."""
+    attrs = provenance(make_detector("dog", max_keypoints=300), descriptor, None)
+    with schema_kept(database, schema) as kept:
+        return extract_into(
+            ColmapFeatureSink(database, images, attrs, schema=kept), images, descriptor
+        )
+
+
+@pytest.mark.parametrize("schema", [3, 4])
 def test_extract_into_a_database_stores_readable_descriptors(
-    posed_scene, random_weights_dir, tmp_path
+    posed_scene, random_weights_dir, tmp_path, schema
 ):
     images = posed_scene / "images"
     detector = make_detector("dog", max_keypoints=300)
     sift = make_descriptor("sift")
     database = tmp_path / "sift.db"
-    sink = ColmapFeatureSink(database, images, provenance(detector, sift, None))
-    extract_into(sink, images, sift)
+    extract_in_schema(database, images, sift, schema)
+    assert read_schema(database).schema == schema
+    assert has_only_colmap3_tables(database) == (schema == 3)
     source = ColmapFeatureSource(database)
     assert source.names() == sorted(p.name for p in images.iterdir())
     features = source.read("view02.png")
@@ -165,11 +190,14 @@ def test_extract_into_a_database_stores_readable_descriptors(
     np.testing.assert_allclose(np.linalg.norm(features.descriptors, axis=1), 1, atol=1e-5)
     assert (features.descriptors @ fresh.T).diagonal().min() > 0.99
 
+    source.close()
+
     gift = make_descriptor("gift", "cpu", random_weights_dir)
     database = tmp_path / "gift.db"
-    sink = ColmapFeatureSink(database, images, provenance(detector, gift, None))
-    report = extract_into(sink, images, gift)
+    report = extract_in_schema(database, images, gift, schema)
     assert len(report.done) == 5
+    # Schema 3 has no descriptor type: the provenance says the rows are float32 bytes.
+    assert ("type" in database_tables(database)["descriptors"]) == (schema == 4)
     source = ColmapFeatureSource(database)
     assert source.attrs["descriptor"] == "gift" and source.attrs["weights_sha256"] == gift.sha256
     image = read_image(images / "view03.png")

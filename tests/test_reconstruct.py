@@ -6,9 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pycolmap
 import pytest
-from conftest import centroid_near
+from conftest import centroid_near, has_only_colmap3_tables, pose_errors
 
 from giftcli.colmap_db import ColmapError, import_colmap
+from giftcli.colmap_schema import read_schema
 from giftcli.plane_scene import TexturedQuad, look_at, render_view
 from giftcli.pose_gt import pinhole, read_colmap_model
 from giftcli.reconstruction import ReconstructionError, reconstruct
@@ -42,31 +43,21 @@ def test_render_view_refuses_quads_behind_the_camera():
         render_view([TexturedQuad(np.zeros((4, 4, 3), np.uint8), behind)], camera)
 
 
-def align_to_truth(estimated: dict, truth: dict) -> tuple[np.ndarray, float, np.ndarray]:
-    """Similarity (R, s, t) with centre_est ~ s R centre_true + t (rotations from all cameras)."""
-    names = sorted(truth)
-    M = sum(truth[n].R.T @ estimated[n].R for n in names)  # = sum R_world^T, up to noise
-    U, _, Vt = np.linalg.svd(M)
-    R_world = (U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt).T
-    a = np.array([R_world @ truth[n].center for n in names])
-    b = np.array([estimated[n].center for n in names])
-    a0, b0 = a - a.mean(0), b - b.mean(0)
-    s = (a0 * b0).sum() / (a0**2).sum()
-    return R_world, s, b.mean(0) - s * a.mean(0)
-
-
-def rotation_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
-
-
 @pytest.mark.parametrize(
-    ("known_intrinsics", "max_rotation_deg", "max_centre_error"),
+    ("known_intrinsics", "max_rotation_deg", "max_centre_error", "schema"),
     # Unknown intrinsics (one shared camera, as from one video) couple with the baseline
     # on 5 near-planar views: a few percent of focal error shows as centre error.
-    [(True, 0.3, 0.01), (False, 0.5, 0.02)],
+    # Each database schema once.
+    [(True, 0.3, 0.01, 4), (False, 0.5, 0.02, 3)],
 )
 def test_reconstruction_registers_every_image_at_its_true_pose(
-    posed_scene, scene_matches, tmp_path, known_intrinsics, max_rotation_deg, max_centre_error
+    posed_scene,
+    scene_matches,
+    tmp_path,
+    known_intrinsics,
+    max_rotation_deg,
+    max_centre_error,
+    schema,
 ):
     features, matches = scene_matches
     truth = read_colmap_model(posed_scene / "sparse")
@@ -80,9 +71,16 @@ def test_reconstruction_registers_every_image_at_its_true_pose(
         )
     database = tmp_path / "db.db"
     import_colmap(
-        features, matches, database, intrinsics=intrinsics, single_camera=not known_intrinsics
+        features,
+        matches,
+        database,
+        intrinsics=intrinsics,
+        single_camera=not known_intrinsics,
+        schema=schema,
     )
     report = reconstruct(database, posed_scene / "images", tmp_path / "model", num_threads=2)
+    assert read_schema(database).schema == schema  # the mapper's pycolmap upgrade undone
+    assert has_only_colmap3_tables(database) == (schema == 3)
     assert report.num_registered == report.num_images == len(truth)
     assert report.unregistered == [] and report.num_points3D > 500
     assert report.mean_reprojection_error < 0.5
@@ -95,13 +93,8 @@ def test_reconstruction_registers_every_image_at_its_true_pose(
     ]
     estimated = read_colmap_model(tmp_path / "model")
     assert sorted(estimated) == sorted(truth)
-    R_world, s, t = align_to_truth(estimated, truth)
-    extent = np.ptp(np.array([c.center for c in truth.values()]), axis=0).max()
-    for name, true in truth.items():
-        est = estimated[name]
-        assert rotation_deg(est.R @ R_world @ true.R.T) < max_rotation_deg, name
-        centre_error = np.linalg.norm(s * R_world @ true.center + t - est.center) / s
-        assert centre_error < max_centre_error * extent, name
+    for name, (rotation_error, centre_error) in pose_errors(estimated, truth).items():
+        assert rotation_error < max_rotation_deg and centre_error < max_centre_error, name
     for camera in pycolmap.Reconstruction(str(tmp_path / "model")).cameras.values():
         # Without intrinsics the mapper starts from COLMAP's 1.2 x 320 = 384 px.
         assert camera.params[0] == pytest.approx(260.0, rel=0.05)

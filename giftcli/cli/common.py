@@ -36,6 +36,14 @@ quiet_option = click.option("-q", "--quiet", is_flag=True, help="no progress bar
 device_option = click.option(
     "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True
 )
+colmap_schema_option = click.option(
+    "--colmap-schema",
+    type=click.Choice(["3", "4"]),
+    callback=lambda _ctx, _param, value: None if value is None else int(value),
+    help="COLMAP database tables: 3 = COLMAP 3.x's, read by COLMAP 3.x (what distributions "
+    "ship) and by pycolmap 4.x; 4 = pycolmap 4.x's (rigs, frames), which COLMAP 3.x cannot "
+    "open. Default: 3 for a new database; an existing one keeps its own",
+)
 
 
 def load_descriptors(

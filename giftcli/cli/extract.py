@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import click
 
-from .common import device_option, fail, logger, quiet_option, setup_logging
+from .common import colmap_schema_option, device_option, fail, logger, quiet_option, setup_logging
 
 
 @click.command()
@@ -22,6 +23,7 @@ from .common import device_option, fail, logger, quiet_option, setup_logging
     type=click.Path(dir_okay=False, path_type=Path),
     help="write into a COLMAP database instead of (or as well as) HDF5",
 )
+@colmap_schema_option
 @click.option(
     "--image-list",
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
@@ -68,6 +70,7 @@ def extract(
     image_dir: Path,
     output: Path | None,
     colmap_db: Path | None,
+    colmap_schema: int | None,
     image_list: Path | None,
     detector: str,
     descriptor: str,
@@ -95,17 +98,22 @@ def extract(
         det = make_detector(detector, max_keypoints=max_keypoints, grid_step=grid_step)
         desc = make_descriptor(descriptor, resolve_device(device), weights)
         attrs = provenance(det, desc, resize_max)
-        sinks = []
-        if output is not None:
-            sinks.append(H5FeatureSink(output, attrs, overwrite=overwrite))
-        if colmap_db is not None:
-            from ..colmap_db import ColmapFeatureSink
+        with contextlib.ExitStack() as stack:
+            sinks = []
+            if output is not None:
+                sinks.append(H5FeatureSink(output, attrs, overwrite=overwrite))
+            if colmap_db is not None:
+                from ..colmap_db import ColmapFeatureSink
+                from ..colmap_schema import schema_kept
 
-            sinks.append(ColmapFeatureSink(colmap_db, image_dir, attrs, overwrite=overwrite))
-        sink = sinks[0] if len(sinks) == 1 else TeeSink(sinks)
-        report = extract_features(
-            image_dir, sink, det, desc, resize_max, image_list, progress=not quiet
-        )
+                schema = stack.enter_context(schema_kept(colmap_db, colmap_schema, overwrite))
+                sinks.append(
+                    ColmapFeatureSink(colmap_db, image_dir, attrs, overwrite, schema=schema)
+                )
+            sink = sinks[0] if len(sinks) == 1 else TeeSink(sinks)
+            report = extract_features(
+                image_dir, sink, det, desc, resize_max, image_list, progress=not quiet
+            )
     except (ImageError, WeightsError, OutputMismatchError, ValueError) as e:
         fail(str(e))
     logger.info(

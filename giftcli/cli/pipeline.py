@@ -9,7 +9,14 @@ from pathlib import Path
 import click
 
 from ..relative_pose import DEFAULT_THRESHOLD_PX
-from .common import device_option, fail, logger, quiet_option, setup_logging
+from .common import (
+    colmap_schema_option,
+    device_option,
+    fail,
+    logger,
+    quiet_option,
+    setup_logging,
+)
 
 existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
 existing_dir = click.Path(exists=True, file_okay=False, path_type=Path)
@@ -93,6 +100,7 @@ def pairs(source: Path, output: Path, exhaustive: bool, sequential: int | None, 
     help="COLMAP database: read features from it when FEATURES is not given, "
     "write matches and verified two-view geometries into it",
 )
+@colmap_schema_option
 @ratio_option
 @max_distance_option
 @click.option("--descriptor", help="refuse features made with another descriptor (e.g. gift, sift)")
@@ -105,6 +113,7 @@ def match(
     pairs_path: Path | None,
     output: Path | None,
     colmap_db: Path | None,
+    colmap_schema: int | None,
     ratio: float | None,
     max_distance: float | None,
     descriptor: str | None,
@@ -134,6 +143,11 @@ def match(
         fail(f"{output}: the matches would overwrite the features; choose another -o")
     with user_errors(), contextlib.ExitStack() as stack:
         config = MatchConfig(ratio, max_distance)
+        if colmap_db is not None:
+            from ..colmap_schema import schema_kept
+
+            # First in, last out: after every pycolmap connection below has closed.
+            stack.enter_context(schema_kept(colmap_db, colmap_schema))
         if features is not None:
             source = H5FeatureSource(features)
         else:
@@ -204,6 +218,7 @@ def match(
     type=click.Path(file_okay=False, path_type=Path),
     help="then run incremental mapping and write the model to this folder",
 )
+@colmap_schema_option
 @overwrite_option
 @quiet_option
 def import_colmap(
@@ -218,12 +233,14 @@ def import_colmap(
     verify_max_error: float,
     min_inliers: int,
     reconstruct_to: Path | None,
+    colmap_schema: int | None,
     overwrite: bool,
     quiet: bool,
 ) -> None:
     """Write FEATURES and MATCHES into a new COLMAP database and verify the pairs."""
     from ..colmap_db import VerificationOptions
     from ..colmap_db import import_colmap as run_import
+    from ..colmap_schema import DEFAULT_SCHEMA
     from ..pairs import read_pairs
 
     setup_logging(quiet)
@@ -242,6 +259,7 @@ def import_colmap(
             read_pairs(pairs_path) if pairs_path else None,
             VerificationOptions(verify_max_error, min_inliers),
             overwrite,
+            colmap_schema or DEFAULT_SCHEMA,
         )
     logger.info(
         "%s: %d images, %d matched pairs (%d matches), %d verified pairs (%d inliers)",
