@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-slow lint format demo bench data train clean
+.PHONY: install colmap test test-slow lint format demo bench data train clean
 
 install: $(STAMP)
 
@@ -15,8 +15,18 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -e '.[dev]'
 	touch $(STAMP)
 
-test: install
-	$(BIN)/python -m pytest -q
+# Debian's COLMAP (3.8 on Debian 12) for the checks that run the real `colmap` on gift's
+# databases (tests/test_colmap3.py). Installed with apt-get as root or with password-less
+# sudo; where that fails the tests skip and say why, and `make test` goes on.
+colmap:
+	@command -v colmap >/dev/null || { \
+		if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO="sudo -n"; fi; \
+		$$SUDO apt-get update -qq && \
+		$$SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends colmap \
+		|| echo "make: could not install colmap; the tests that run it will be skipped"; }
+
+test: install colmap
+	$(BIN)/python -m pytest -q -rs
 
 test-slow: install
 	$(BIN)/python -m pytest -q -m slow
