@@ -210,8 +210,12 @@ def rewrite_as_schema3(database: Path) -> None:
     """Give a closed database COLMAP 3.x's tables only, keeping every id, blob and
     verified geometry, the pose priors of a schema-3 ``images`` table, and tables that
     are neither COLMAP's nor pycolmap's (gift's provenance). Rigs, frames and descriptor
-    types are dropped. Nothing happens to a database that is schema 3 already; else it
-    is rebuilt beside itself and renamed over, so a failure leaves it as it was.
+    types are dropped; columns the database lacks (the pose priors of schema 4) are NULL.
+    Nothing happens to a database that is schema 3 already; else it is rebuilt beside
+    itself and renamed over, so a failure leaves it as it was.
+
+    Raises:
+        ColmapError: a database that lacks a table COLMAP 3.x needs.
     """
     database = Path(database)
     if not database.is_file():
@@ -225,9 +229,9 @@ def rewrite_as_schema3(database: Path) -> None:
         create_schema3(tmp)
         with contextlib.closing(sqlite3.connect(tmp)) as con:
             con.execute("ATTACH DATABASE ? AS old", (str(database),))
-            old_images = set(_columns(con, "images", "old"))
             for table, columns in SCHEMA3_COLUMNS.items():
-                picked = [c if table != "images" or c in old_images else "NULL" for c in columns]
+                old = set(_columns(con, table, "old"))
+                picked = [c if c in old else "NULL" for c in columns]
                 con.execute(
                     f"INSERT INTO main.{table} ({', '.join(columns)}) "
                     f"SELECT {', '.join(picked)} FROM old.{table}"
@@ -243,6 +247,8 @@ def rewrite_as_schema3(database: Path) -> None:
             con.commit()
             con.execute("DETACH DATABASE old")
         replace_database(tmp, database)
+    except sqlite3.Error as e:
+        raise ColmapError(f"{database}: cannot be given COLMAP 3.x's tables ({e})") from e
     finally:
         remove_database(tmp)
 

@@ -209,6 +209,19 @@ def test_a_database_keeps_its_schema_or_is_refused_naming_both(
     assert result.output.startswith(f"Error: {db3}: the database is schema 3 (COLMAP 3.x tables")
     assert "user_version 3800 = COLMAP 3.8), not the schema 4 chosen" in result.output
     assert (db3.read_bytes(), db4.read_bytes()) == before
+
+    # A database neither gift nor COLMAP's SIFT filled: refused, naming what it is.
+    foreign = tmp_path / "foreign.db"
+    shutil.copy(db3, foreign)
+    with contextlib.closing(sqlite3.connect(foreign)) as con, con:
+        con.execute("DROP TABLE gift_attributes")
+    result = gift("match", "--colmap-db", foreign, ok=False)
+    assert result.output == (
+        f"Error: {foreign}: no descriptors gift can match in this schema 3 (COLMAP 3.x tables; "
+        "user_version 3800 = COLMAP 3.8) database: gift reads COLMAP's SIFT (uint8, 128 per "
+        "keypoint) and what `gift extract --colmap-db` wrote\n"
+    )
+    assert has_only_colmap3_tables(foreign)  # pycolmap's upgrade undone, although it failed
     with pytest.raises(ColmapError, match="unknown schema 5"):
         resolve_schema(db3, 5)
 

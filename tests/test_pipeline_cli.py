@@ -10,6 +10,7 @@ import cv2
 import pycolmap
 import pytest
 from click.testing import CliRunner
+from conftest import has_only_colmap3_tables
 
 from giftcli.cli import cli
 from giftcli.h5io import read_attrs, read_matches
@@ -94,8 +95,10 @@ def test_extract_and_match_inside_a_colmap_database(posed_scene, random_weights_
     images, db = posed_scene / "images", tmp_path / "db.db"
     gift("extract", images, "--colmap-db", db, "--weights", random_weights_dir,
          "--max-keypoints", "200", "-q")  # fmt: skip
+    assert has_only_colmap3_tables(db)  # a new database: schema 3
     result = gift("match", "--colmap-db", db, "-o", tmp_path / "m.h5", "--descriptor", "gift")
     assert "matched 10 pair(s)" in result.output
+    assert has_only_colmap3_tables(db)  # what pycolmap added is gone again
     with pycolmap.Database.open(str(db)) as database:
         assert database.num_matched_image_pairs() == 10
     again = gift("match", "--colmap-db", db)
