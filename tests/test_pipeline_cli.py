@@ -127,6 +127,8 @@ def test_bad_input_fails_in_one_line_and_keeps_outputs(posed_scene, scene_matche
     result = gift("import-colmap", features, matches, "--database", db, ok=False)
     assert "already exists" in result.output and db.read_bytes() == b"precious"
     gift("match", ok=False)
+    result = gift("match", features, "-o", tmp_path / "new.h5", "--colmap-schema", "3", ok=False)
+    assert "--colmap-schema needs --colmap-db" in result.output
     assert (
         "would overwrite the features" in gift("match", features, "-o", features, ok=False).output
     )

@@ -94,6 +94,8 @@ def extract(
     setup_logging(quiet)
     if output is None and colmap_db is None:
         fail("give an output: -o feats.h5 and/or --colmap-db db.db")
+    if colmap_schema is not None and colmap_db is None:
+        fail("--colmap-schema needs --colmap-db")
     try:
         det = make_detector(detector, max_keypoints=max_keypoints, grid_step=grid_step)
         desc = make_descriptor(descriptor, resolve_device(device), weights)

@@ -139,6 +139,8 @@ def match(
         fail("give a features file, or --colmap-db to match the features of a database")
     if output is None and colmap_db is None:
         fail("give an output: -o matches.h5 and/or --colmap-db db.db")
+    if colmap_schema is not None and colmap_db is None:
+        fail("--colmap-schema needs --colmap-db")
     if output is not None and features is not None and output.resolve() == features.resolve():
         fail(f"{output}: the matches would overwrite the features; choose another -o")
     with user_errors(), contextlib.ExitStack() as stack:
