@@ -44,6 +44,14 @@ precision_option = click.option(
     help="network compute precision; auto: bf16 where the CPU (AMX-BF16, AVX-512 BF16) or "
     "GPU runs it natively, else fp32. Descriptors are float32 either way",
 )
+colmap_schema_option = click.option(
+    "--colmap-schema",
+    type=click.Choice(["3", "4"]),
+    callback=lambda _ctx, _param, value: None if value is None else int(value),
+    help="COLMAP database tables: 3 = COLMAP 3.x's, read by COLMAP 3.x (what distributions "
+    "ship) and by pycolmap 4.x; 4 = pycolmap 4.x's (rigs, frames), which COLMAP 3.x cannot "
+    "open. Default: 3 for a new database; an existing one keeps its own",
+)
 
 
 def load_descriptors(

@@ -2,11 +2,20 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import click
 
-from .common import device_option, fail, logger, precision_option, quiet_option, setup_logging
+from .common import (
+    colmap_schema_option,
+    device_option,
+    fail,
+    logger,
+    precision_option,
+    quiet_option,
+    setup_logging,
+)
 
 
 @click.command()
@@ -22,6 +31,7 @@ from .common import device_option, fail, logger, precision_option, quiet_option,
     type=click.Path(dir_okay=False, path_type=Path),
     help="write into a COLMAP database instead of (or as well as) HDF5",
 )
+@colmap_schema_option
 @click.option(
     "--image-list",
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
@@ -69,6 +79,7 @@ def extract(
     image_dir: Path,
     output: Path | None,
     colmap_db: Path | None,
+    colmap_schema: int | None,
     image_list: Path | None,
     detector: str,
     descriptor: str,
@@ -93,21 +104,28 @@ def extract(
     setup_logging(quiet)
     if output is None and colmap_db is None:
         fail("give an output: -o feats.h5 and/or --colmap-db db.db")
+    if colmap_schema is not None and colmap_db is None:
+        fail("--colmap-schema needs --colmap-db")
     try:
         det = make_detector(detector, max_keypoints=max_keypoints, grid_step=grid_step)
         desc = make_descriptor(descriptor, resolve_device(device), weights, precision)
         attrs = provenance(det, desc, resize_max)
-        sinks = []
-        if output is not None:
-            sinks.append(H5FeatureSink(output, attrs, overwrite=overwrite))
-        if colmap_db is not None:
-            from ..colmap_db import ColmapFeatureSink
+        with contextlib.ExitStack() as stack:
+            sinks = []
+            if output is not None:
+                sinks.append(H5FeatureSink(output, attrs, overwrite=overwrite))
+            if colmap_db is not None:
+                from ..colmap_db import ColmapFeatureSink
+                from ..colmap_schema import schema_kept
 
-            sinks.append(ColmapFeatureSink(colmap_db, image_dir, attrs, overwrite=overwrite))
-        sink = sinks[0] if len(sinks) == 1 else TeeSink(sinks)
-        report = extract_features(
-            image_dir, sink, det, desc, resize_max, image_list, progress=not quiet
-        )
+                schema = stack.enter_context(schema_kept(colmap_db, colmap_schema, overwrite))
+                sinks.append(
+                    ColmapFeatureSink(colmap_db, image_dir, attrs, overwrite, schema=schema)
+                )
+            sink = sinks[0] if len(sinks) == 1 else TeeSink(sinks)
+            report = extract_features(
+                image_dir, sink, det, desc, resize_max, image_list, progress=not quiet
+            )
     except (ImageError, WeightsError, OutputMismatchError, ValueError) as e:
         fail(str(e))
     logger.info(

@@ -10,6 +10,7 @@ import click
 
 from ..relative_pose import DEFAULT_THRESHOLD_PX
 from .common import (
+    colmap_schema_option,
     device_option,
     fail,
     logger,
@@ -100,6 +101,7 @@ def pairs(source: Path, output: Path, exhaustive: bool, sequential: int | None, 
     help="COLMAP database: read features from it when FEATURES is not given, "
     "write matches and verified two-view geometries into it",
 )
+@colmap_schema_option
 @ratio_option
 @max_distance_option
 @click.option("--descriptor", help="refuse features made with another descriptor (e.g. gift, sift)")
@@ -112,6 +114,7 @@ def match(
     pairs_path: Path | None,
     output: Path | None,
     colmap_db: Path | None,
+    colmap_schema: int | None,
     ratio: float | None,
     max_distance: float | None,
     descriptor: str | None,
@@ -137,10 +140,17 @@ def match(
         fail("give a features file, or --colmap-db to match the features of a database")
     if output is None and colmap_db is None:
         fail("give an output: -o matches.h5 and/or --colmap-db db.db")
+    if colmap_schema is not None and colmap_db is None:
+        fail("--colmap-schema needs --colmap-db")
     if output is not None and features is not None and output.resolve() == features.resolve():
         fail(f"{output}: the matches would overwrite the features; choose another -o")
     with user_errors(), contextlib.ExitStack() as stack:
         config = MatchConfig(ratio, max_distance)
+        if colmap_db is not None:
+            from ..colmap_schema import schema_kept
+
+            # First in, last out: after every pycolmap connection below has closed.
+            stack.enter_context(schema_kept(colmap_db, colmap_schema))
         if features is not None:
             source = H5FeatureSource(features)
         else:
@@ -211,6 +221,7 @@ def match(
     type=click.Path(file_okay=False, path_type=Path),
     help="then run incremental mapping and write the model to this folder",
 )
+@colmap_schema_option
 @overwrite_option
 @quiet_option
 def import_colmap(
@@ -225,12 +236,14 @@ def import_colmap(
     verify_max_error: float,
     min_inliers: int,
     reconstruct_to: Path | None,
+    colmap_schema: int | None,
     overwrite: bool,
     quiet: bool,
 ) -> None:
     """Write FEATURES and MATCHES into a new COLMAP database and verify the pairs."""
     from ..colmap_db import VerificationOptions
     from ..colmap_db import import_colmap as run_import
+    from ..colmap_schema import DEFAULT_SCHEMA
     from ..pairs import read_pairs
 
     setup_logging(quiet)
@@ -249,6 +262,7 @@ def import_colmap(
             read_pairs(pairs_path) if pairs_path else None,
             VerificationOptions(verify_max_error, min_inliers),
             overwrite,
+            colmap_schema or DEFAULT_SCHEMA,
         )
     logger.info(
         "%s: %d images, %d matched pairs (%d matches), %d verified pairs (%d inliers)",
