@@ -102,6 +102,7 @@ def test_torn_staging_write_is_ignored(tmp_path, monkeypatch):
     with pytest.raises(OSError, match="killed"):
         writer.put("b.jpg", fake_features(3))
     monkeypatch.undo()
+    del writer  # the process died: its lock is gone
     resumed = StagedH5Writer(path, ATTRS)
     assert resumed.done_names() == {"a.jpg"}
     resumed.close()
@@ -114,6 +115,7 @@ def test_periodic_commits_and_resume(tmp_path):
     for i in range(3):
         writer.put(f"{i}.jpg", fake_features(2, seed=i))
     assert list_h5_names(path) == ["0.jpg", "1.jpg"]  # committed; 2.jpg only staged
+    del writer  # killed
     assert StagedH5Writer(path, ATTRS).done_names() == {"0.jpg", "1.jpg", "2.jpg"}
 
 
@@ -159,6 +161,7 @@ def test_failed_commit_keeps_the_old_output(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert list_h5_names(path) == ["old.jpg"]
     assert list(tmp_path.glob("feats.h5.tmp-*"))  # the half-made copy ...
+    del writer  # killed
     resumed = StagedH5Writer(path, ATTRS)
     assert not list(tmp_path.glob("feats.h5.tmp-*"))  # ... is cleaned up
     assert resumed.done_names() == {"old.jpg", "new.jpg"}
