@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
-from pathlib import Path
+from collections import Counter
+from pathlib import Path, PurePosixPath
 
 import cv2
 import numpy as np
+
+from .errors import GiftError
 
 IMAGE_EXTENSIONS = (
     ".jpg",
@@ -22,27 +25,59 @@ MAX_PIXELS = 100_000_000
 """Images above this many pixels are refused (decompression-bomb guard)."""
 
 
-class ImageError(ValueError):
-    """An image file that cannot be used; the message names the file."""
+class ImageError(GiftError, ValueError):
+    """An image file (or list of images) that cannot be used; the message names the file."""
 
 
 def read_name_list(path: Path) -> list[str]:
-    """The names listed in a text file: one per line, blank lines and ``#`` comments skipped."""
-    lines = Path(path).read_text().splitlines()
+    """The names listed in a text file: one per line, blank lines and ``#`` comments skipped.
+
+    Raises:
+        ImageError: the file is not UTF-8 text.
+    """
+    try:
+        lines = Path(path).read_text().splitlines()
+    except UnicodeDecodeError:
+        raise ImageError(f"{path}: not a text list of image names (not UTF-8)") from None
     return [ln.strip() for ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
 
 
-def list_images(root: Path, image_list: Path | None = None) -> list[str]:
-    """Image names (posix paths relative to ``root``), sorted.
+def read_image_list(path: Path) -> list[str]:
+    """The image names of a list file (:func:`read_name_list`), in order, normalised
+    (``./a.png`` is ``a.png``).
 
-    Found recursively by extension (case-insensitive), or read from ``image_list``
-    (one name per line, ``#`` comments allowed).
+    Raises:
+        ImageError: a name outside the image folder (absolute, or with ``..``), or a
+            name listed twice.
+    """
+    names = [PurePosixPath(n).as_posix() for n in read_name_list(path)]
+    outside = [n for n in names if n.startswith("/") or ".." in PurePosixPath(n).parts]
+    if outside:
+        raise ImageError(
+            f"{path}: names must be relative to the image folder, without '..': "
+            + ", ".join(outside[:5])
+        )
+    twice = sorted(n for n, count in Counter(names).items() if count > 1)
+    if twice:
+        raise ImageError(f"{path}: image names listed twice: {', '.join(twice[:10])}")
+    return names
+
+
+def list_images(root: Path, image_list: Path | None = None) -> list[str]:
+    """Image names (posix paths relative to ``root``).
+
+    Found recursively by extension (case-insensitive), sorted, or read from
+    ``image_list`` in its order (:func:`read_image_list`).
+
+    Raises:
+        ImageError: ``root`` is not a folder, or the list is unusable or names
+            missing files.
     """
     root = Path(root)
     if not root.is_dir():
         raise ImageError(f"{root}: not a directory")
     if image_list is not None:
-        names = read_name_list(image_list)
+        names = read_image_list(image_list)
         missing = [n for n in names if not (root / n).is_file()]
         if missing:
             raise ImageError(
@@ -88,6 +123,47 @@ def _header_size(path: Path) -> tuple[int, int] | None:
             f.seek(length - 2, 1)
 
 
+_STANDALONE_MARKERS = {0x01, *range(0xD0, 0xD8)}  # TEM and RST0-7: no length field
+
+
+def _jpeg_complete(data: bytes) -> bool:
+    """Whether a JPEG's segments and scans run up to its end-of-image marker.
+
+    Walks the markers, skipping each segment by its length (so an EXIF thumbnail's
+    end marker is not taken for the image's) and each scan's entropy-coded data up
+    to the next marker. Whatever follows the end marker (a phone's motion-photo
+    video, say) is ignored.
+    """
+    pos, end = 2, len(data)
+    while pos + 1 < end:
+        if data[pos] != 0xFF:  # stray bytes between segments: libjpeg skips them too
+            pos = data.find(b"\xff", pos)
+            if pos < 0:
+                return False
+            continue
+        marker = data[pos + 1]
+        if marker == 0xD9:
+            return True
+        if marker == 0xFF or marker in _STANDALONE_MARKERS:  # fill byte, or no length
+            pos += 1 if marker == 0xFF else 2
+            continue
+        if pos + 3 >= end:
+            return False
+        pos += 2 + int.from_bytes(data[pos + 2 : pos + 4], "big")
+        if marker == 0xDA:  # start of scan: entropy-coded data up to the next marker
+            while True:
+                pos = data.find(b"\xff", pos)
+                if pos < 0 or pos + 1 >= end:
+                    return False
+                if data[pos + 1] == 0x00 or data[pos + 1] in _STANDALONE_MARKERS:
+                    pos += 2  # a stuffed 0xFF byte, or a restart marker
+                elif data[pos + 1] == 0xFF:
+                    pos += 1
+                else:
+                    break
+    return False
+
+
 def read_image(path: Path) -> np.ndarray:
     """Read an image as (H, W, 3) uint8 RGB.
 
@@ -109,7 +185,7 @@ def read_image(path: Path) -> np.ndarray:
         raise ImageError(
             f"{path}: {size[0]}x{size[1]} pixels exceeds the {MAX_PIXELS:,} pixel limit"
         )
-    if data[:2].tobytes() == b"\xff\xd8" and b"\xff\xd9" not in data[-4096:].tobytes():
+    if data[:2].tobytes() == b"\xff\xd8" and not _jpeg_complete(data.tobytes()):
         # libjpeg decodes a truncated file with a warning and gray fill: refuse it.
         raise ImageError(f"{path}: truncated JPEG (no end-of-image marker)")
     img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
@@ -136,12 +212,19 @@ def resize_max(image: np.ndarray, max_side: int | None) -> tuple[np.ndarray, np.
         in the resized image map back as ``(kp + 0.5) / scale - 0.5``.
     """
     h, w = image.shape[:2]
-    if not max_side or max(h, w) <= max_side:
+    size = resized_size(w, h, max_side)
+    if size == (w, h):
         return image, np.ones(2)
-    ratio = max_side / max(h, w)
-    size = (max(1, round(w * ratio)), max(1, round(h * ratio)))
     resized = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
     return resized, np.array([size[0] / w, size[1] / h])
+
+
+def resized_size(width: int, height: int, max_side: int | None) -> tuple[int, int]:
+    """``(W, H)`` of a ``width`` x ``height`` image after :func:`resize_max`."""
+    if not max_side or max(width, height) <= max_side:
+        return width, height
+    ratio = max_side / max(width, height)
+    return max(1, round(width * ratio)), max(1, round(height * ratio))
 
 
 def to_gray(image: np.ndarray) -> np.ndarray:

@@ -7,19 +7,19 @@ unordered: a file never holds both (a, b) and (b, a), nor (a, a).
 
 from __future__ import annotations
 
-from collections import Counter
 from pathlib import Path
 
 import h5py
 
 from .atomic import atomic_write_text
+from .errors import GiftError
 from .h5io import list_h5_names
-from .images import list_images
+from .images import list_images, read_image_list
 
 Pair = tuple[str, str]
 
 
-class PairsError(ValueError):
+class PairsError(GiftError, ValueError):
     """A pairs file or image list that cannot be used; the message names the file and line."""
 
 
@@ -44,31 +44,36 @@ def read_image_names(source: Path) -> list[str]:
 
     A folder is searched recursively (names relative to it, sorted); an HDF5 file
     gives its image groups; a text file gives one name per line in file order
-    (``#`` comments and blank lines skipped).
+    (:func:`giftcli.images.read_image_list`).
 
     Raises:
-        PairsError: no names found, or duplicates in a list.
+        PairsError: no names found, or a ``.h5`` file that is not HDF5.
+        ImageError: an unusable list (not text, names twice or outside the folder).
+        H5FileError: an unreadable HDF5 file.
     """
     source = Path(source)
     if source.is_dir():
         names = list_images(source)
     elif h5py.is_hdf5(source):
         names = list_h5_names(source)
+    elif source.suffix.lower() in (".h5", ".hdf5"):
+        raise PairsError(f"{source}: not an HDF5 file (a features file was expected)")
     else:
-        lines = source.read_text().splitlines()
-        names = [ln.strip() for ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
-        dupes = sorted(n for n, count in Counter(names).items() if count > 1)
-        if dupes:
-            raise PairsError(f"{source}: image names listed twice: {', '.join(dupes[:10])}")
+        names = read_image_list(source)
     if not names:
         raise PairsError(f"{source}: no image names found")
     return names
 
 
+def valid_name(name: str) -> bool:
+    """Whether a pairs file can hold the image name (not empty, no whitespace)."""
+    return bool(name) and not any(c.isspace() for c in name)
+
+
 def _check_names(pairs: list[Pair], where: str) -> None:
     for n0, n1 in pairs:
         for n in (n0, n1):
-            if not n or any(c.isspace() for c in n):
+            if not valid_name(n):
                 raise PairsError(f"{where}: image name {n!r} is empty or has whitespace")
 
 
@@ -100,11 +105,15 @@ def read_pairs(path: Path) -> list[Pair]:
 
     Raises:
         PairsError: a line that is not two names (file and line number in the message),
-            or a file without any pair.
+            or a file without any pair of two different images.
     """
     path = Path(path)
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise PairsError(f"{path}: not a text pairs file (not UTF-8)") from None
     pairs = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(text.splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -116,4 +125,7 @@ def read_pairs(path: Path) -> list[Pair]:
         pairs.append((fields[0], fields[1]))
     if not pairs:
         raise PairsError(f"{path}: no pairs in the file")
-    return dedup_pairs(pairs)
+    pairs = dedup_pairs(pairs)
+    if not pairs:
+        raise PairsError(f"{path}: only self-pairs (an image with itself): nothing to match")
+    return pairs

@@ -93,6 +93,29 @@ def test_bad_files_raise_naming_the_file(tmp_path):
         read_image(tmp_path / "gone.png")
 
 
+def test_jpeg_end_is_found_by_walking_its_segments(tmp_path):
+    image = make_texture(60, 80, seed=4)
+    plain = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))[1].tobytes()
+    progressive = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes()
+    (tmp_path / "plain.jpg").write_bytes(plain)
+    expected = read_image(tmp_path / "plain.jpg")
+    # A phone's motion photo: a video after the end-of-image marker.
+    (tmp_path / "motion.jpg").write_bytes(plain + b"\x00\x00\x00\x18ftypmp42" + bytes(9000))
+    np.testing.assert_array_equal(read_image(tmp_path / "motion.jpg"), expected)
+    (tmp_path / "progressive.jpg").write_bytes(progressive)
+    assert read_image(tmp_path / "progressive.jpg").shape == (60, 80, 3)
+    # An EXIF-like segment holding a thumbnail's end marker does not hide a truncation.
+    thumbnail = b"Exif\x00\x00" + plain[:40] + b"\xff\xd9"
+    segment = b"\xff\xe1" + (len(thumbnail) + 2).to_bytes(2, "big") + thumbnail
+    with_exif = plain[:2] + segment + plain[2:]
+    (tmp_path / "exif.jpg").write_bytes(with_exif)
+    np.testing.assert_array_equal(read_image(tmp_path / "exif.jpg"), expected)
+    for data in (with_exif[: len(with_exif) - 300], progressive[: len(progressive) // 2]):
+        (tmp_path / "cut.jpg").write_bytes(data)
+        with pytest.raises(ImageError, match="truncated JPEG"):
+            read_image(tmp_path / "cut.jpg")
+
+
 def test_unreadable_file(tmp_path, monkeypatch):
     """No read permission (faked: root reads any file) fails this image with a clear error."""
     path = write_image(tmp_path / "secret.png", make_texture(8, 8))

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from giftcli.h5io import StagedH5Writer, features_datasets
+from giftcli.images import ImageError
 from giftcli.pairs import (
     PairsError,
     pairs_exhaustive,
@@ -95,7 +96,7 @@ def test_image_names_from_folder_features_file_and_list(tmp_path):
     listing.write_text("# video order\nz.png\na.png\n\nm.png\n")
     assert read_image_names(listing) == ["z.png", "a.png", "m.png"]
     listing.write_text("a.png\nb.png\na.png\n")
-    with pytest.raises(PairsError, match="listed twice: a.png"):
+    with pytest.raises(ImageError, match="listed twice: a.png"):
         read_image_names(listing)
     listing.write_text("\n# empty\n")
     with pytest.raises(PairsError, match="no image names"):
