@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import prepare_output, remove_stale_temporaries, temporary_path
+from .errors import GiftError
 from .extraction import ImageFeatures
 from .h5io import Features, OutputMismatchError, read_attrs, read_features
 from .match_features import (
@@ -57,7 +59,7 @@ DEFAULT_FOCAL_FACTOR = 1.2
 """COLMAP's default focal length, in units of the longer image side, without EXIF."""
 
 
-class ColmapError(ValueError):
+class ColmapError(GiftError, ValueError):
     """A database or intrinsics file that cannot be used; the message names the file."""
 
 
@@ -244,7 +246,7 @@ class ColmapFeatureSink:
     transaction, so a crash never leaves half an image and a rerun resumes. An image
     already in the database without features (e.g. from COLMAP's own import) keeps
     its camera. With ``overwrite``, a fresh database is built beside the old one and
-    replaces it on :meth:`close`.
+    replaces it on :meth:`close` (:meth:`abort` deletes it and keeps the old one).
 
     Raises:
         OutputMismatchError: the database holds features made with other settings.
@@ -256,13 +258,14 @@ class ColmapFeatureSink:
         self.path = Path(db_path)
         self.image_dir = Path(image_dir)
         self.attrs = dict(attrs)
-        self.work = self.path.with_name(self.path.name + ".overwrite") if overwrite else self.path
-        if overwrite:
-            _remove_database(self.work)  # a crashed earlier --overwrite run
+        prepare_output(self.path)
+        remove_stale_temporaries(self.path)  # those of killed --overwrite runs
+        self.work = temporary_path(self.path) if overwrite else self.path
         if self.work.exists():
             self._check_resumable(read_db_attrs(self.work))
         _write_db_attrs(self.work, self.attrs)  # before pycolmap opens it (see above)
         self.db = pycolmap.Database.open(str(self.work))
+        self.written = 0  # images written by this run
 
     def _check_resumable(self, existing: dict) -> None:
         if not existing:
@@ -305,11 +308,20 @@ class ColmapFeatureSink:
             self.db.write_descriptors(
                 image_id, encode_descriptors(self.attrs["descriptor"], features.descriptors)
             )
+        self.written += 1
 
     def close(self) -> None:
         self.db.close()
         if self.work != self.path:
             _replace_database(self.work, self.path)
+
+    def abort(self) -> None:
+        self.db.close()
+        if self.work != self.path:
+            _remove_database(self.work)
+            logger.warning("%s: left as it was (--overwrite did not finish)", self.path)
+        elif self.written:
+            logger.warning("%s: %d more image(s) saved; a rerun resumes", self.path, self.written)
 
 
 # --- gift match --colmap-db ---------------------------------------------------------------
@@ -471,6 +483,7 @@ class ColmapMatchSink:
                 + ", ".join(differ[:10])
             )
         self.ids = images
+        self.written = 0  # pairs written by this run
 
     def is_done(self, name0: str, name1: str) -> bool:
         return self.db.exists_matches(self.ids[name0], self.ids[name1])
@@ -479,10 +492,21 @@ class ColmapMatchSink:
         # -1 must go first: pycolmap would store it as 4294967295.
         pairs = matches0_to_pairs(matches0).astype(np.uint32)
         self.db.write_matches(self.ids[name0], self.ids[name1], pairs)
+        self.written += 1
 
     def close(self) -> None:
         self.db.close()
         verify_database(self.path, self.verification)
+
+    def abort(self) -> None:
+        self.db.close()
+        if self.written:
+            logger.warning(
+                "%s: %d more pair(s) matched and saved, not yet verified; a rerun matches "
+                "the rest and verifies them all",
+                self.path,
+                self.written,
+            )
 
 
 # --- gift import-colmap ---------------------------------------------------------------
@@ -550,6 +574,7 @@ def import_colmap(
     pairs: list[Pair] | None = None,
     verification: VerificationOptions = VerificationOptions(),
     overwrite: bool = False,
+    pairs_where: str = "the pairs",
 ) -> ImportReport:
     """Write features and matches into a new COLMAP database, then verify the pairs.
 
@@ -565,6 +590,7 @@ def import_colmap(
         intrinsics: known cameras (:func:`read_intrinsics`); they override the others.
         pairs: the pairs to import (default: every pair in ``matches``).
         overwrite: replace an existing database.
+        pairs_where: where ``pairs`` come from (e.g. the pairs file), for messages.
 
     Raises:
         ColmapError, MatchInputError: bad or inconsistent input (nothing written).
@@ -572,11 +598,12 @@ def import_colmap(
     import pycolmap
 
     database = Path(database)
+    prepare_output(database)
     if database.exists() and not overwrite:
         raise ColmapError(f"{database}: already exists; pass --overwrite to replace it")
     source = H5FeatureSource(features)
     names = source.names()
-    where = str(matches) if pairs is None else "the pairs"
+    where = str(matches) if pairs is None else pairs_where
     pairs = dedup_pairs(read_match_pairs(matches, names) if pairs is None else pairs)
     check_same_features(read_attrs(matches), source.attrs, matches)
     shapes = validate_match_input(source, pairs, where)
@@ -591,8 +618,8 @@ def import_colmap(
         sizes[name] = (int(feats.image_size[0]), int(feats.image_size[1]))
     cameras = _cameras_for(features, sizes, image_dir, camera_model, single_camera, intrinsics)
 
-    tmp = database.with_name(f"{database.name}.tmp-{os.getpid()}")
-    _remove_database(tmp)
+    tmp = temporary_path(database)
+    remove_stale_temporaries(database)  # those of killed runs, and a failed one of ours
     try:
         with pycolmap.Database.open(str(tmp)) as db, pycolmap.DatabaseTransaction(db):
             written: dict[int, tuple[int, int]] = {}

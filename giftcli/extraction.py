@@ -9,13 +9,16 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
+import torch
 
 from . import __version__
 from .descriptors import LearnedDescriptor, SIFTDescriptor
 from .detectors import DoGDetector, GridDetector, Keypoints
 from .h5io import StagedH5Writer, features_datasets
-from .images import ImageError, list_images, read_image, resize_max
+from .images import ImageError, list_images, read_image, resize_max, resized_size
+from .memory import DescribeCost, available_bytes
 from .networks import InputTooSmallError
+from .pairs import valid_name
 from .progress import progress_bar
 
 logger = logging.getLogger("giftcli")
@@ -31,18 +34,24 @@ class ImageFeatures:
 
 
 class FeatureSink(Protocol):
-    """Where extracted features go: an HDF5 file or a COLMAP database."""
+    """Where extracted features go: an HDF5 file or a COLMAP database.
+
+    A run ends with :meth:`close` when it is complete, or :meth:`abort` after an error
+    or an interrupt (which keeps what is finished and never replaces an older output
+    with a partial one).
+    """
 
     def done_names(self) -> set[str]: ...
     def put(self, name: str, features: ImageFeatures) -> None: ...
     def close(self) -> None: ...
+    def abort(self) -> None: ...
 
 
 class H5FeatureSink:
     """Features into an hloc-layout HDF5 file, crash-safe and resumable."""
 
     def __init__(self, path: Path, attrs: dict, overwrite: bool = False) -> None:
-        self.writer = StagedH5Writer(path, attrs, overwrite=overwrite)
+        self.writer = StagedH5Writer(path, attrs, overwrite=overwrite, unit="image")
 
     def done_names(self) -> set[str]:
         return self.writer.done_names()
@@ -56,6 +65,9 @@ class H5FeatureSink:
 
     def close(self) -> None:
         self.writer.close()
+
+    def abort(self) -> None:
+        self.writer.abort()
 
 
 class TeeSink:
@@ -74,6 +86,10 @@ class TeeSink:
     def close(self) -> None:
         for s in self.sinks:
             s.close()
+
+    def abort(self) -> None:
+        for s in self.sinks:
+            s.abort()
 
 
 def describe_image(
@@ -125,6 +141,24 @@ class ExtractReport:
     failed: dict[str, str] = field(default_factory=dict)
 
 
+def describe_cost(
+    detector: DoGDetector | GridDetector, descriptor: LearnedDescriptor | SIFTDescriptor
+) -> DescribeCost:
+    """The memory one image's extraction takes with these (:mod:`giftcli.memory`)."""
+    if isinstance(detector, GridDetector):
+        return DescribeCost(descriptor.name, keypoints_per_megapixel=1e6 / detector.step**2)
+    if detector.max_keypoints:
+        return DescribeCost(descriptor.name, max_keypoints=detector.max_keypoints)
+    # DoG without a limit: one per 8x8 px bounds it (the demo scene's images: 1 per 11x11)
+    return DescribeCost(descriptor.name, keypoints_per_megapixel=1e6 / 64)
+
+
+def _describe_device(descriptor: LearnedDescriptor | SIFTDescriptor) -> torch.device:
+    if isinstance(descriptor, LearnedDescriptor):
+        return next(descriptor.model.parameters()).device
+    return torch.device("cpu")
+
+
 def extract_features(
     image_dir: Path,
     sink: FeatureSink,
@@ -133,45 +167,72 @@ def extract_features(
     max_side: int | None = None,
     image_list: Path | None = None,
     progress: bool = False,
+    memory_budget: int | None = None,
 ) -> ExtractReport:
-    """Extract features of every image under ``image_dir`` into ``sink``.
+    """Extract features of every image under ``image_dir`` into ``sink``; closes it.
 
     Images already in the sink are skipped (resume). A bad image is reported in
-    ``failed`` with a one-line reason and the others still get done; an image
-    without keypoints is stored with empty arrays and listed in ``empty``.
+    ``failed`` with a one-line reason and the others still get done: a file that
+    cannot be read, a name with whitespace (pairs files cannot hold it), an image
+    whose description would need more than ``memory_budget`` bytes (default: the
+    memory available at the start, when describing on the CPU; see
+    :mod:`giftcli.memory`) or more GPU memory than there is. An image without
+    keypoints is stored with empty arrays and listed in ``empty``. After an error or
+    an interrupt the sink is aborted (:meth:`FeatureSink.abort`), not closed.
 
     Raises:
         ImageError: ``image_dir`` holds no images (or the list names missing ones).
     """
     image_dir = Path(image_dir)
-    names = list_images(image_dir, image_list)
-    if not names:
-        raise ImageError(f"{image_dir}: no images found (looked for jpg, png, ppm, ...)")
     report = ExtractReport()
-    done = sink.done_names()
-    todo = [n for n in names if n not in done]
-    report.skipped = [n for n in names if n in done]
-    if report.skipped:
-        logger.info("%d of %d images already done, skipping them", len(done), len(names))
     try:
+        names = list_images(image_dir, image_list)
+        if not names:
+            raise ImageError(f"{image_dir}: no images found (looked for jpg, png, ppm, ...)")
+        done = sink.done_names()
+        todo = [n for n in names if n not in done]
+        report.skipped = [n for n in names if n in done]
+        if report.skipped:
+            logger.info(
+                "%d of %d images already done, skipping them", len(report.skipped), len(names)
+            )
+        if memory_budget is None and _describe_device(descriptor).type == "cpu":
+            memory_budget = available_bytes()
+        cost = describe_cost(detector, descriptor)
         with progress_bar(todo, "extract", progress) as bar:
             for name in bar:
+                path = image_dir / name
                 try:
-                    image = read_image(image_dir / name)
+                    if not valid_name(name):
+                        raise ImageError(
+                            f"{path}: the name has whitespace, which pairs files cannot "
+                            "hold (COLMAP and hloc split their lines on it); rename the file"
+                        )
+                    image = read_image(path)
+                    h, w = image.shape[:2]
+                    if memory_budget is not None:
+                        cost.check(path, w, h, max_side, memory_budget)
                     feats = describe_image(image, detector, descriptor, max_side)
                 except ImageError as e:
                     report.failed[name] = str(e)
                 except InputTooSmallError as e:
-                    h, w = image.shape[:2]
-                    report.failed[name] = f"{image_dir / name}: {w}x{h} px is too small ({e})"
+                    report.failed[name] = f"{path}: {w}x{h} px is too small ({e})"
+                except torch.OutOfMemoryError:
+                    ww, wh = resized_size(w, h, max_side)
+                    report.failed[name] = (
+                        f"{path}: out of GPU memory describing it at {ww}x{wh} px; "
+                        "use a smaller --resize-max"
+                    )
                 if name in report.failed:
                     logger.error("%s", report.failed[name])
                     continue
                 if len(feats.keypoints) == 0:
                     report.empty.append(name)
-                    logger.warning("%s: no keypoints found; stored empty arrays", image_dir / name)
+                    logger.warning("%s: no keypoints found; stored empty arrays", path)
                 sink.put(name, feats)
                 report.done.append(name)
-    finally:
-        sink.close()
+    except BaseException:
+        sink.abort()
+        raise
+    sink.close()
     return report

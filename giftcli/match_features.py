@@ -21,11 +21,14 @@ import numpy as np
 import torch
 
 from . import __version__
+from .errors import GiftError
 from .h5io import (
     Features,
+    NotInFileError,
     StagedH5Writer,
     list_h5_names,
     names_to_pair,
+    open_h5,
     read_attrs,
     read_features,
     read_matches,
@@ -50,7 +53,7 @@ FEATURE_CACHE_SIZE = 32
 """Images whose features are kept in memory while walking the pairs."""
 
 
-class MatchInputError(ValueError):
+class MatchInputError(GiftError, ValueError):
     """Features, pairs or matches that do not fit together; the message names the file."""
 
 
@@ -66,11 +69,13 @@ class FeatureSource(Protocol):
 
 
 class MatchSink(Protocol):
-    """Where matches go."""
+    """Where matches go; :meth:`close` ends a complete run, :meth:`abort` one stopped by
+    an error or an interrupt (keeping what is finished, doing no more work)."""
 
     def is_done(self, name0: str, name1: str) -> bool: ...
     def put(self, name0: str, name1: str, matches0: np.ndarray, scores0: np.ndarray) -> None: ...
     def close(self) -> None: ...
+    def abort(self) -> None: ...
 
 
 class H5FeatureSource:
@@ -91,7 +96,7 @@ class H5FeatureSource:
     def shapes(self) -> dict[str, tuple[int, int]]:
         """``{name: (num_keypoints, descriptor_dim)}`` read from the dataset shapes."""
         out = {}
-        with h5py.File(self.path, "r") as f:
+        with open_h5(self.path) as f:
             for name in self._names:
                 group = f[name]
                 if "descriptors" not in group or "keypoints" not in group:
@@ -110,7 +115,7 @@ class H5MatchSink:
     """Matches into an hloc-layout matches file, one entry per unordered pair."""
 
     def __init__(self, path: Path, attrs: dict, overwrite: bool = False) -> None:
-        self.writer = StagedH5Writer(path, attrs, overwrite=overwrite)
+        self.writer = StagedH5Writer(path, attrs, overwrite=overwrite, unit="pair")
         self._done = self.writer.done_names()
 
     def is_done(self, name0: str, name1: str) -> bool:
@@ -130,6 +135,9 @@ class H5MatchSink:
 
     def close(self) -> None:
         self.writer.close()
+
+    def abort(self) -> None:
+        self.writer.abort()
 
 
 def match_provenance(source_attrs: dict, config: MatchConfig) -> dict:
@@ -214,7 +222,8 @@ def match_pairs(
     device: torch.device | str = "cpu",
     progress: bool = False,
 ) -> MatchReport:
-    """Mutual-NN match every pair not yet in all ``sinks``; closes the sinks.
+    """Mutual-NN match every pair not yet in all ``sinks``; closes the sinks, or aborts
+    them after an error or an interrupt (no verification of a partial database).
 
     Call :func:`validate_match_input` first: this function assumes the pairs fit.
     """
@@ -237,9 +246,12 @@ def match_pairs(
                         sink.put(name0, name1, matches0, scores0)
                 report.done += 1
                 report.num_matches.append(int((matches0 >= 0).sum()))
-    finally:
+    except BaseException:
         for sink in sinks:
-            sink.close()
+            sink.abort()
+        raise
+    for sink in sinks:
+        sink.close()
     return report
 
 
@@ -251,7 +263,7 @@ def read_match_pairs(matches: Path, names: list[str]) -> list[Pair]:
     """
     by_key = {n.replace("/", "-"): n for n in names}
     pairs, unknown = [], []
-    with h5py.File(matches, "r") as f:
+    with open_h5(matches) as f:
         for key0, group in f.items():
             if not isinstance(group, h5py.Group):
                 continue
@@ -298,8 +310,8 @@ def read_pair_matches(
     """
     try:
         idx, scores = read_matches(matches, name0, name1)
-    except KeyError as e:
-        raise MatchInputError(str(e.args[0])) from e
+    except NotInFileError as e:
+        raise MatchInputError(str(e)) from e
     for side, (name, count) in enumerate(zip((name0, name1), num_keypoints, strict=True)):
         if len(idx) and idx[:, side].max() >= count:
             raise MatchInputError(

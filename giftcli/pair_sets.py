@@ -24,6 +24,8 @@ import cv2
 import numpy as np
 
 from . import __version__
+from .atomic import prepare_output
+from .errors import GiftError
 from .images import IMAGE_EXTENSIONS, read_image, resize_max
 from .progress import progress_bar
 from .synthetic import SPLITS, SYNTHETIC_SIZE, crop_to_size, synthesize_view
@@ -33,7 +35,7 @@ HPATCHES_MAX_SIDE = 480
 _H_FILE = re.compile(r"H_1_(\d+)")
 
 
-class PairSetError(ValueError):
+class PairSetError(GiftError, ValueError):
     """A pair set that cannot be used; the message names the file or folder."""
 
 
@@ -165,7 +167,7 @@ def _write_split(
     final = Path(out) / split
     if final.exists() and not overwrite:
         raise PairSetError(f"{final}: already exists; pass overwrite (--overwrite) to replace it")
-    final.parent.mkdir(parents=True, exist_ok=True)
+    prepare_output(final)
     tmp = final.with_name(f".{split}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()

@@ -247,7 +247,6 @@ def write_results(
         The two paths.
     """
     output_dir = Path(output_dir)
-    output_dir.mkdir(parents=True, exist_ok=True)
     fields = [*PairResult.__dataclass_fields__, "pose_error_deg"]
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=fields, lineterminator="\n")
@@ -345,7 +344,6 @@ def evaluate_sequence(
             f"{pairs}: images without ground truth in {sequence}: {', '.join(unknown[:10])}"
         )
     work_dir = Path(work_dir)
-    work_dir.mkdir(parents=True, exist_ok=True)
     write_pairs(work_dir / "pairs.txt", pair_list)
     if features is None:
         if extractor is None:

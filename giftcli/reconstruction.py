@@ -2,7 +2,9 @@
 
 The mapper writes its models into a temporary folder next to the output; the model
 with the most registered images is moved into place when mapping is over, so the
-output folder is either absent, the previous one, or a complete model.
+output folder is either absent, the previous one, or a complete model. One run at a
+time writes an output (:class:`giftcli.locking.OutputLock`); the temporary folders of
+killed runs are removed by the next one.
 """
 
 from __future__ import annotations
@@ -13,12 +15,15 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .atomic import prepare_output, remove_stale_temporaries, temporary_path
 from .colmap_db import open_database
+from .errors import GiftError
+from .locking import OutputLock
 
 logger = logging.getLogger("giftcli")
 
 
-class ReconstructionError(RuntimeError):
+class ReconstructionError(GiftError, RuntimeError):
     """Mapping that cannot start or produced no model; the message says why."""
 
 
@@ -62,48 +67,51 @@ def reconstruct(
     Raises:
         ColmapError: ``database`` is missing or not a database.
         ReconstructionError: no verified pairs, an existing output, or no model.
+        OutputBusyError: another process is writing ``output``.
     """
     import pycolmap
 
     database, output = Path(database), Path(output)
-    if output.exists() and any(output.iterdir()) and not overwrite:
-        raise ReconstructionError(f"{output}: exists and is not empty; pass --overwrite")
-    with open_database(database) as db:
-        num_images = db.num_images()
-        num_verified = db.num_verified_image_pairs()
-        names = {image.image_id: image.name for image in db.read_all_images()}
-    if num_verified == 0:
-        raise ReconstructionError(
-            f"{database}: no verified image pairs (import matches with `gift import-colmap` "
-            "or `gift match --colmap-db` first)"
-        )
-    options = pycolmap.IncrementalPipelineOptions()
-    options.num_threads = num_threads
-    options.min_model_size = min_model_size
-    options.random_seed = random_seed
-    options.ba_refine_focal_length = refine_intrinsics
-    options.ba_refine_extra_params = refine_intrinsics
-
-    work = output.with_name(f"{output.name}.tmp-{os.getpid()}")
-    shutil.rmtree(work, ignore_errors=True)
-    work.mkdir(parents=True)
-    try:
-        models = pycolmap.incremental_mapping(str(database), str(image_dir), str(work), options)
-        if not models:
+    prepare_output(output)
+    with OutputLock(output):
+        if output.exists() and any(output.iterdir()) and not overwrite:
+            raise ReconstructionError(f"{output}: exists and is not empty; pass --overwrite")
+        with open_database(database) as db:
+            num_images = db.num_images()
+            num_verified = db.num_verified_image_pairs()
+            names = {image.image_id: image.name for image in db.read_all_images()}
+        if num_verified == 0:
             raise ReconstructionError(
-                f"{database}: the mapper found no model of >= {min_model_size} images "
-                f"({num_verified} verified pairs); try more matches or pairs"
+                f"{database}: no verified image pairs (import matches with `gift import-colmap` "
+                "or `gift match --colmap-db` first)"
             )
-        best = max(models, key=lambda k: models[k].num_reg_images())
-        rec = models[best]
-        final = work / "model"
-        final.mkdir()
-        (rec.write_text if text else rec.write_binary)(str(final))
-        if output.exists():
-            shutil.rmtree(output)
-        os.replace(final, output)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
+        options = pycolmap.IncrementalPipelineOptions()
+        options.num_threads = num_threads
+        options.min_model_size = min_model_size
+        options.random_seed = random_seed
+        options.ba_refine_focal_length = refine_intrinsics
+        options.ba_refine_extra_params = refine_intrinsics
+
+        remove_stale_temporaries(output)  # those of killed runs, and a failed one of ours
+        work = temporary_path(output)
+        work.mkdir()
+        try:
+            models = pycolmap.incremental_mapping(str(database), str(image_dir), str(work), options)
+            if not models:
+                raise ReconstructionError(
+                    f"{database}: the mapper found no model of >= {min_model_size} images "
+                    f"({num_verified} verified pairs); try more matches or pairs"
+                )
+            best = max(models, key=lambda k: models[k].num_reg_images())
+            rec = models[best]
+            final = work / "model"
+            final.mkdir()
+            (rec.write_text if text else rec.write_binary)(str(final))
+            if output.exists():
+                shutil.rmtree(output)
+            os.replace(final, output)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
     registered = {image.name for image in rec.images.values() if image.has_pose}
     report = ReconstructionReport(
         output=output,

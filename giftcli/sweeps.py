@@ -151,7 +151,6 @@ def sweep_pck(
 def write_sweep(result: SweepResult, out_dir: Path) -> tuple[Path, Path]:
     """Write ``sweep_<kind>.csv`` and ``sweep_<kind>.png`` (PCK@5) into ``out_dir``."""
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     csv_path, png_path = out_dir / f"sweep_{result.kind}.csv", out_dir / f"sweep_{result.kind}.png"
     atomic_write_text(csv_path, result.to_csv())
     atomic_write_bytes(png_path, result.plot_png())
