@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import torch
 
+from .errors import GiftError
+
 DEVICE_CHOICES = ("auto", "cpu", "cuda")
+
+
+class DeviceError(GiftError, ValueError):
+    """A device that was asked for but is not there."""
 
 
 def resolve_device(choice: str = "auto") -> torch.device:
@@ -14,5 +20,5 @@ def resolve_device(choice: str = "auto") -> torch.device:
     if choice == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if choice == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda was asked for, but torch sees no CUDA device")
+        raise DeviceError("--device cuda was asked for, but torch sees no CUDA device")
     return torch.device(choice)

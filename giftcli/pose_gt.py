@@ -20,9 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_write_text
+from .errors import GiftError
 
 
-class GroundTruthError(ValueError):
+class GroundTruthError(GiftError, ValueError):
     """A dataset whose ground truth is missing or malformed; the message names the file."""
 
 

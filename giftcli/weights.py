@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 
 from .atomic import atomic_write_bytes, atomic_write_text
+from .errors import GiftError
 from .group_sampling import GIFT_GRID, GIFT_R_GRID
 from .models import GIFTModel, ModelSettings, VCNNModel, build_model
 
@@ -34,7 +35,7 @@ ARCHITECTURES: dict[str, ModelSettings] = {
 WEIGHTS_ENV = "GIFT_WEIGHTS_DIR"
 
 
-class WeightsError(RuntimeError):
+class WeightsError(GiftError, RuntimeError):
     """Weights that are missing, corrupt or do not fit their architecture."""
 
 

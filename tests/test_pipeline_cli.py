@@ -17,12 +17,13 @@ from giftcli.h5io import read_attrs, read_matches
 COMMANDS = ["pairs", "match", "import-colmap", "reconstruct", "pose-eval", "viz"]
 
 
-def gift(*args: str, ok: bool = True):
+def gift(*args: str, ok: bool = True, usage: bool = False):
+    """Run gift; ``ok=False``: a failure on input (status 1), ``usage=True``: on options (2)."""
     result = CliRunner().invoke(cli, [str(a) for a in args], prog_name="gift")
-    if ok:
+    if ok and not usage:
         assert result.exit_code == 0, result.output + repr(result.exception)
     else:
-        assert result.exit_code == 1, result.output + repr(result.exception)
+        assert result.exit_code == (2 if usage else 1), result.output + repr(result.exception)
         assert result.exception is None or isinstance(result.exception, SystemExit)
         assert "Traceback" not in result.output
     return result
@@ -123,14 +124,16 @@ def test_bad_input_fails_in_one_line_and_keeps_outputs(posed_scene, scene_matche
     db.write_bytes(b"precious")
     result = gift("import-colmap", features, matches, "--database", db, ok=False)
     assert "already exists" in result.output and db.read_bytes() == b"precious"
-    gift("match", ok=False)
+    gift("match", usage=True)
     assert (
         "would overwrite the features" in gift("match", features, "-o", features, ok=False).output
     )
-    gift("pairs", features, "-o", pairs, "--exhaustive", "--sequential", "2", ok=False)
-    result = gift("pose-eval", posed_scene, "-o", tmp_path / "p", "--pairs", "sometimes", ok=False)
+    gift("pairs", features, "-o", pairs, "--exhaustive", "--sequential", "2", usage=True)
+    result = gift(
+        "pose-eval", posed_scene, "-o", tmp_path / "p", "--pairs", "sometimes", usage=True
+    )
     assert "neither all nor consecutive nor a file" in result.output
-    result = gift("pose-eval", posed_scene, "-o", tmp_path / "p", "--matches", matches, ok=False)
+    result = gift("pose-eval", posed_scene, "-o", tmp_path / "p", "--matches", matches, usage=True)
     assert "--matches needs the --features" in result.output
     result = gift("viz", "keypoints", posed_scene / "images", features, "nope.png", "-o",
                   tmp_path / "k.png", ok=False)  # fmt: skip

@@ -10,14 +10,21 @@ import click
 from .. import __version__
 from ..cpu_runtime import apply_cpu_runtime_defaults
 from .bench import bench
+from .common import DEBUG_ENV, GiftGroup
 from .extract import extract
 from .pipeline import import_colmap, match, pairs, pose_eval, reconstruct, viz
 from .train import train
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=GiftGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="gift")
-def cli() -> None:
+@click.option(
+    "--debug",
+    is_flag=True,
+    envvar=DEBUG_ENV,
+    help=f"show the traceback of a failure too (also: {DEBUG_ENV}=1)",
+)
+def cli(debug: bool) -> None:
     """GIFT local features: extract, match, import into COLMAP, evaluate, train."""
 
 

@@ -125,21 +125,17 @@ def pck(
     """
     from ..atomic import atomic_write_text
     from ..detectors import make_detector
-    from ..images import ImageError
     from ..pair_sets import load_pairs
     from ..pck import evaluate_pck
 
     setup_logging(quiet)
-    try:
-        pairs = load_pairs(data)
-        det = make_detector(detector, max_keypoints=max_keypoints, grid_step=grid_step)
-        descriptors, unavailable = load_descriptors(list(descriptor_names), device, weights)
-        if not descriptors:
-            fail("no descriptor could be loaded: " + "; ".join(unavailable.values()))
-        logger.info("%d pairs in %s", len(pairs), data)
-        report = evaluate_pck(pairs, det, descriptors, progress=not quiet, max_side=resize_max)
-    except (ImageError, ValueError) as e:
-        fail(str(e))
+    pairs = load_pairs(data)
+    det = make_detector(detector, max_keypoints=max_keypoints, grid_step=grid_step)
+    descriptors, unavailable = load_descriptors(list(descriptor_names), device, weights)
+    if not descriptors:
+        fail("no descriptor could be loaded: " + "; ".join(unavailable.values()))
+    logger.info("%d pairs in %s", len(pairs), data)
+    report = evaluate_pck(pairs, det, descriptors, progress=not quiet, max_side=resize_max)
     report.unavailable.update(unavailable)
     if json_path is not None:
         atomic_write_text(json_path, report.to_json())
@@ -221,44 +217,41 @@ def make_synthetic(
     quiet: bool,
 ) -> None:
     """Build seeded illum / view / es / er pair sets from the images in IMAGE_DIR."""
-    from ..images import ImageError, list_images
+    from ..images import list_images
     from ..pair_sets import load_pairs, write_pair_variants, write_synthetic_set
 
     setup_logging(quiet)
-    try:
+    if from_pairs:
+        base = load_pairs(image_dir)
+    else:
+        paths = [image_dir / n for n in list_images(image_dir, image_list)]
+        if not paths:
+            fail(f"{image_dir}: no images found (looked for jpg, png, ppm, ...)")
+    for split in dict.fromkeys(splits):
         if from_pairs:
-            base = load_pairs(image_dir)
+            written = write_pair_variants(
+                base,
+                output,
+                split,
+                seed,
+                max_side=resize_max,
+                er_range=er_range,
+                overwrite=overwrite,
+                progress=not quiet,
+            )
         else:
-            paths = [image_dir / n for n in list_images(image_dir, image_list)]
-            if not paths:
-                fail(f"{image_dir}: no images found (looked for jpg, png, ppm, ...)")
-        for split in dict.fromkeys(splits):
-            if from_pairs:
-                written = write_pair_variants(
-                    base,
-                    output,
-                    split,
-                    seed,
-                    max_side=resize_max,
-                    er_range=er_range,
-                    overwrite=overwrite,
-                    progress=not quiet,
-                )
-            else:
-                written = write_synthetic_set(
-                    paths,
-                    output,
-                    split,
-                    num_pairs,
-                    seed,
-                    size=size,
-                    er_range=er_range,
-                    overwrite=overwrite,
-                    progress=not quiet,
-                )
-            logger.info("wrote %d %s pairs to %s", len(written), split, output / split)
-    except (ImageError, ValueError) as e:
-        fail(str(e))
+            written = write_synthetic_set(
+                paths,
+                output,
+                split,
+                num_pairs,
+                seed,
+                size=size,
+                er_range=er_range,
+                overwrite=overwrite,
+                progress=not quiet,
+            )
+        logger.info("wrote %d %s pairs to %s", len(written), split, output / split)
 
 
 @bench.command("sweep")
@@ -323,25 +316,22 @@ def sweep(
 ) -> None:
     """PCK as rotation (0-180 deg) and scale (1x-4x) grow, as CSV, PNG plot and table."""
     from ..detectors import make_detector
-    from ..images import ImageError, list_images, read_image
+    from ..images import list_images, read_image
     from ..sweeps import sweep_pck, write_sweep
     from ..synthetic import crop_to_size
 
     setup_logging(quiet)
-    try:
-        names = list_images(image_dir, image_list)[:num_images]
-        if not names:
-            fail(f"{image_dir}: no images found (looked for jpg, png, ppm, ...)")
-        images = [crop_to_size(read_image(image_dir / n)) for n in names]
-        det = make_detector(detector, max_keypoints=max_keypoints, grid_step=grid_step)
-        descriptors, unavailable = load_descriptors(list(descriptor_names), device, weights)
-        if not descriptors:
-            fail("no descriptor could be loaded: " + "; ".join(unavailable.values()))
-        for kind in dict.fromkeys(kinds):
-            values = {"rotation": rotations, "scale": scales}[kind]
-            result = sweep_pck(images, det, descriptors, kind, values, progress=not quiet)
-            csv_path, png_path = write_sweep(result, output)
-            logger.info("wrote %s and %s", csv_path, png_path)
-            click.echo(result.to_markdown())
-    except (ImageError, ValueError) as e:
-        fail(str(e))
+    names = list_images(image_dir, image_list)[:num_images]
+    if not names:
+        fail(f"{image_dir}: no images found (looked for jpg, png, ppm, ...)")
+    images = [crop_to_size(read_image(image_dir / n)) for n in names]
+    det = make_detector(detector, max_keypoints=max_keypoints, grid_step=grid_step)
+    descriptors, unavailable = load_descriptors(list(descriptor_names), device, weights)
+    if not descriptors:
+        fail("no descriptor could be loaded: " + "; ".join(unavailable.values()))
+    for kind in dict.fromkeys(kinds):
+        values = {"rotation": rotations, "scale": scales}[kind]
+        result = sweep_pck(images, det, descriptors, kind, values, progress=not quiet)
+        csv_path, png_path = write_sweep(result, output)
+        logger.info("wrote %s and %s", csv_path, png_path)
+        click.echo(result.to_markdown())

@@ -1,7 +1,19 @@
-"""What every command shares: one-line log messages on stderr and one-line failures."""
+"""What every command shares: one-line log messages on stderr and one error policy.
+
+The policy, applied once for all commands by :class:`GiftGroup`:
+
+- a failure the user can act on (:class:`giftcli.errors.GiftError`, or the system
+  refusing a write: no space, read-only, permission) prints one line
+  ``Error: <path>: <what is wrong>`` and exits with status 1;
+- a usage mistake (options that do not fit together) exits with status 2;
+- Ctrl-C exits with status 130 after the outputs have said what they kept;
+- anything else is a bug and keeps its traceback. ``gift --debug`` (or
+  ``GIFT_DEBUG=1``) shows the traceback of the first kind too.
+"""
 
 from __future__ import annotations
 
+import errno
 import logging
 import sys
 from pathlib import Path
@@ -9,7 +21,44 @@ from typing import NoReturn
 
 import click
 
+from ..errors import GiftError
+
 logger = logging.getLogger("giftcli")
+
+DEBUG_ENV = "GIFT_DEBUG"
+
+ENVIRONMENT_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM}
+"""System errors that say something about the machine (disk full, read-only, not
+allowed), not about gift: shown as one-line failures."""
+
+
+class Interrupted(click.ClickException):
+    """Ctrl-C: exit status 130, the shell's convention for SIGINT."""
+
+    exit_code = 130
+
+
+class GiftGroup(click.Group):
+    """The ``gift`` command group: runs a command under the error policy (module doc)."""
+
+    def invoke(self, ctx: click.Context):
+        debug = ctx.params.get("debug", False)
+        try:
+            return super().invoke(ctx)
+        except GiftError as e:
+            if debug:
+                raise
+            raise click.ClickException(str(e)) from e
+        except OSError as e:
+            if debug or e.errno not in ENVIRONMENT_ERRNOS:
+                raise
+            where = f"{e.filename}: " if e.filename else ""
+            raise click.ClickException(f"{where}{e.strerror}") from e
+        except KeyboardInterrupt:
+            raise Interrupted(
+                "interrupted; what was finished is kept (see above), "
+                "and rerunning the same command resumes from there"
+            ) from None
 
 
 class _OneLineFormatter(logging.Formatter):
@@ -32,6 +81,11 @@ def fail(message: str) -> NoReturn:
     raise click.ClickException(message)
 
 
+def usage_error(message: str) -> NoReturn:
+    """Stop the command for options that do not fit together (exit status 2)."""
+    raise click.UsageError(message)
+
+
 quiet_option = click.option("-q", "--quiet", is_flag=True, help="no progress bar, warnings only")
 device_option = click.option(
     "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True
@@ -48,7 +102,8 @@ def load_descriptors(
         one-line reason (logged as a warning), so that a benchmark goes on without it.
 
     Raises:
-        ValueError: an unknown name or device.
+        ValueError: an unknown name.
+        DeviceError: a device that is not there.
     """
     from ..descriptors import make_descriptor
     from ..devices import resolve_device

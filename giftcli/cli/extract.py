@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import click
 
-from .common import device_option, fail, logger, quiet_option, setup_logging
+from .common import device_option, fail, logger, quiet_option, setup_logging, usage_error
 
 
 @click.command()
@@ -61,6 +62,13 @@ from .common import device_option, fail, logger, quiet_option, setup_logging
     type=click.Path(exists=True, file_okay=False, path_type=Path),
     help="weights folder with a manifest.json (default: the shipped weights)",
 )
+@click.option(
+    "--max-memory",
+    type=click.FloatRange(min=0, min_open=True),
+    metavar="GB",
+    help="refuse images whose description would need more (default: the memory "
+    "available at the start; CPU only)",
+)
 @device_option
 @click.option("--overwrite", is_flag=True, help="recompute every image, replace the output")
 @quiet_option
@@ -75,6 +83,7 @@ def extract(
     grid_step: int,
     resize_max: int,
     weights: Path | None,
+    max_memory: float | None,
     device: str,
     overwrite: bool,
     quiet: bool,
@@ -84,30 +93,27 @@ def extract(
     from ..detectors import make_detector
     from ..devices import resolve_device
     from ..extraction import H5FeatureSink, TeeSink, extract_features, provenance
-    from ..h5io import OutputMismatchError
-    from ..images import ImageError
-    from ..weights import WeightsError
+    from ..memory import GB
 
     setup_logging(quiet)
     if output is None and colmap_db is None:
-        fail("give an output: -o feats.h5 and/or --colmap-db db.db")
-    try:
-        det = make_detector(detector, max_keypoints=max_keypoints, grid_step=grid_step)
-        desc = make_descriptor(descriptor, resolve_device(device), weights)
-        attrs = provenance(det, desc, resize_max)
+        usage_error("give an output: -o feats.h5 and/or --colmap-db db.db")
+    det = make_detector(detector, max_keypoints=max_keypoints, grid_step=grid_step)
+    desc = make_descriptor(descriptor, resolve_device(device), weights)
+    attrs = provenance(det, desc, resize_max)
+    with contextlib.ExitStack() as opened:  # a sink that fails to open aborts those before
         sinks = []
         if output is not None:
             sinks.append(H5FeatureSink(output, attrs, overwrite=overwrite))
+            opened.callback(sinks[-1].abort)
         if colmap_db is not None:
             from ..colmap_db import ColmapFeatureSink
 
             sinks.append(ColmapFeatureSink(colmap_db, image_dir, attrs, overwrite=overwrite))
-        sink = sinks[0] if len(sinks) == 1 else TeeSink(sinks)
-        report = extract_features(
-            image_dir, sink, det, desc, resize_max, image_list, progress=not quiet
-        )
-    except (ImageError, WeightsError, OutputMismatchError, ValueError) as e:
-        fail(str(e))
+        opened.pop_all()
+    sink = sinks[0] if len(sinks) == 1 else TeeSink(sinks)
+    budget = None if max_memory is None else int(max_memory * GB)
+    report = extract_features(image_dir, sink, det, desc, resize_max, image_list, not quiet, budget)
     logger.info(
         "extracted %d image(s), skipped %d already done, %d without keypoints, %d failed",
         len(report.done),
@@ -116,6 +122,4 @@ def extract(
         len(report.failed),
     )
     if report.failed:
-        raise click.ClickException(
-            f"{len(report.failed)} image(s) failed: " + ", ".join(sorted(report.failed))
-        )
+        fail(f"{len(report.failed)} image(s) failed: " + ", ".join(sorted(report.failed)))

@@ -3,31 +3,16 @@
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
 from pathlib import Path
 
 import click
 
 from ..relative_pose import DEFAULT_THRESHOLD_PX
-from .common import device_option, fail, logger, quiet_option, setup_logging
+from .common import device_option, fail, logger, quiet_option, setup_logging, usage_error
 
 existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
 existing_dir = click.Path(exists=True, file_okay=False, path_type=Path)
 output_file = click.Path(dir_okay=False, path_type=Path)
-
-
-@contextlib.contextmanager
-def user_errors() -> Iterator[None]:
-    """Turn the library's input errors into one-line command failures."""
-    from ..reconstruction import ReconstructionError
-    from ..weights import WeightsError
-
-    try:
-        yield
-    except KeyError as e:  # the readers' "no features for image ..." lookups
-        fail(str(e.args[0]) if e.args else repr(e))
-    except (ValueError, OSError, ReconstructionError, WeightsError) as e:
-        fail(str(e))
 
 
 def _colmap_logging(quiet: bool) -> None:
@@ -75,11 +60,10 @@ def pairs(source: Path, output: Path, exhaustive: bool, sequential: int | None, 
 
     setup_logging(quiet)
     if exhaustive and sequential:
-        fail("choose one of --exhaustive and --sequential N")
-    with user_errors():
-        names = read_image_names(source)
-        made = pairs_sequential(names, sequential) if sequential else pairs_exhaustive(names)
-        write_pairs(output, made)
+        usage_error("choose one of --exhaustive and --sequential N")
+    names = read_image_names(source)
+    made = pairs_sequential(names, sequential) if sequential else pairs_exhaustive(names)
+    write_pairs(output, made)
     logger.info("wrote %d pairs of %d images to %s", len(made), len(names), output)
 
 
@@ -127,12 +111,12 @@ def match(
 
     setup_logging(quiet)
     if features is None and colmap_db is None:
-        fail("give a features file, or --colmap-db to match the features of a database")
+        usage_error("give a features file, or --colmap-db to match the features of a database")
     if output is None and colmap_db is None:
-        fail("give an output: -o matches.h5 and/or --colmap-db db.db")
+        usage_error("give an output: -o matches.h5 and/or --colmap-db db.db")
     if output is not None and features is not None and output.resolve() == features.resolve():
         fail(f"{output}: the matches would overwrite the features; choose another -o")
-    with user_errors(), contextlib.ExitStack() as stack:
+    with contextlib.ExitStack() as stack:
         config = MatchConfig(ratio, max_distance)
         if features is not None:
             source = H5FeatureSource(features)
@@ -148,16 +132,20 @@ def match(
             pair_list, where = pairs_exhaustive(source.names()), "the exhaustive pairs"
         shapes = validate_match_input(source, pair_list, where, descriptor)
         sinks = []
-        if output is not None:
-            attrs = match_provenance(source.attrs, config)
-            sinks.append(H5MatchSink(output, attrs, overwrite=overwrite))
-        if colmap_db is not None:
-            from ..colmap_db import ColmapMatchSink, VerificationOptions
+        with contextlib.ExitStack() as opened:  # a sink that fails to open aborts those before
+            if output is not None:
+                attrs = match_provenance(source.attrs, config)
+                sinks.append(H5MatchSink(output, attrs, overwrite=overwrite))
+                opened.callback(sinks[-1].abort)
+            if colmap_db is not None:
+                from ..colmap_db import ColmapMatchSink, VerificationOptions
 
-            _colmap_logging(quiet)
-            used = {n for p in pair_list for n in p}
-            counts = {n: shapes[n][0] for n in used}
-            sinks.append(ColmapMatchSink(colmap_db, counts, VerificationOptions(verify_max_error)))
+                _colmap_logging(quiet)
+                used = {n for p in pair_list for n in p}
+                counts = {n: shapes[n][0] for n in used}
+                options = VerificationOptions(verify_max_error)
+                sinks.append(ColmapMatchSink(colmap_db, counts, options))
+            opened.pop_all()
         report = match_pairs(
             source, pair_list, sinks, config, resolve_device(device), progress=not quiet
         )
@@ -228,21 +216,21 @@ def import_colmap(
 
     setup_logging(quiet)
     if reconstruct_to is not None and image_dir is None:
-        fail("--reconstruct needs --image-dir")
+        usage_error("--reconstruct needs --image-dir")
     _colmap_logging(quiet)
-    with user_errors():
-        report = run_import(
-            features,
-            matches,
-            database,
-            image_dir,
-            camera_model,
-            single_camera,
-            intrinsics,
-            read_pairs(pairs_path) if pairs_path else None,
-            VerificationOptions(verify_max_error, min_inliers),
-            overwrite,
-        )
+    report = run_import(
+        features,
+        matches,
+        database,
+        image_dir,
+        camera_model,
+        single_camera,
+        intrinsics,
+        read_pairs(pairs_path) if pairs_path else None,
+        VerificationOptions(verify_max_error, min_inliers),
+        overwrite,
+        pairs_where=str(pairs_path),
+    )
     logger.info(
         "%s: %d images, %d matched pairs (%d matches), %d verified pairs (%d inliers)",
         database,
@@ -267,16 +255,15 @@ def _reconstruct(
 ) -> None:
     from ..reconstruction import reconstruct as run_mapping
 
-    with user_errors():
-        report = run_mapping(
-            database,
-            image_dir,
-            output,
-            min_model_size=min_model_size,
-            refine_intrinsics=refine_intrinsics,
-            text=text,
-            overwrite=overwrite,
-        )
+    report = run_mapping(
+        database,
+        image_dir,
+        output,
+        min_model_size=min_model_size,
+        refine_intrinsics=refine_intrinsics,
+        text=text,
+        overwrite=overwrite,
+    )
     logger.info(
         "model in %s: %d of %d images registered, %d points, mean reprojection error %.2f px",
         report.output,
@@ -405,34 +392,33 @@ def pose_eval(
 
     setup_logging(quiet)
     if matches is not None and features is None:
-        fail("--matches needs the --features it was made from")
+        usage_error("--matches needs the --features it was made from")
     if pair_mode not in PAIR_MODES and not Path(pair_mode).is_file():
-        fail(f"--pairs: {pair_mode!r} is neither {' nor '.join(PAIR_MODES)} nor a file")
+        usage_error(f"--pairs: {pair_mode!r} is neither {' nor '.join(PAIR_MODES)} nor a file")
     _colmap_logging(quiet)
-    with user_errors():
-        torch_device = resolve_device(device)
-        extractor = None
-        if features is None:
-            extractor = Extractor(
-                make_detector(detector, max_keypoints=max_keypoints),
-                make_descriptor(descriptor or "gift", torch_device, weights),
-                resize_max,
-            )
-        _, summaries = evaluate_dataset(
-            dataset,
-            output,
-            extractor,
-            MatchConfig(ratio, max_distance),
-            pair_mode,
-            estimator,
-            threshold,
-            features,
-            matches,
-            descriptor,
-            torch_device,
-            progress=not quiet,
-            overwrite=overwrite,
+    torch_device = resolve_device(device)
+    extractor = None
+    if features is None:
+        extractor = Extractor(
+            make_detector(detector, max_keypoints=max_keypoints),
+            make_descriptor(descriptor or "gift", torch_device, weights),
+            resize_max,
         )
+    _, summaries = evaluate_dataset(
+        dataset,
+        output,
+        extractor,
+        MatchConfig(ratio, max_distance),
+        pair_mode,
+        estimator,
+        threshold,
+        features,
+        matches,
+        descriptor,
+        torch_device,
+        progress=not quiet,
+        overwrite=overwrite,
+    )
     click.echo(format_table(summaries))
     logger.info(
         "per-pair results in %s, summary in %s",
@@ -487,21 +473,20 @@ def viz_matches(
     from ..viz import draw_matches, write_png
 
     setup_logging(quiet)
-    with user_errors():
-        k0 = read_features(features, name0).keypoints
-        k1 = read_features(features, name1).keypoints
-        idx, _ = read_pair_matches(matches_path, name0, name1, (len(k0), len(k1)))
-        p0, p1 = k0[idx[:, 0]], k1[idx[:, 1]]
-        inliers = fundamental_inliers(p0, p1, threshold)
-        picture = draw_matches(
-            read_image(image_dir / name0),
-            read_image(image_dir / name1),
-            p0,
-            p1,
-            inliers,
-            max_matches,
-        )
-        write_png(output, picture)
+    k0 = read_features(features, name0).keypoints
+    k1 = read_features(features, name1).keypoints
+    idx, _ = read_pair_matches(matches_path, name0, name1, (len(k0), len(k1)))
+    p0, p1 = k0[idx[:, 0]], k1[idx[:, 1]]
+    inliers = fundamental_inliers(p0, p1, threshold)
+    picture = draw_matches(
+        read_image(image_dir / name0),
+        read_image(image_dir / name1),
+        p0,
+        p1,
+        inliers,
+        max_matches,
+    )
+    write_png(output, picture)
     logger.info("%d matches, %d inliers; wrote %s", len(idx), int(inliers.sum()), output)
 
 
@@ -518,7 +503,6 @@ def viz_keypoints(image_dir: Path, features: Path, name: str, output: Path, quie
     from ..viz import draw_keypoints, write_png
 
     setup_logging(quiet)
-    with user_errors():
-        keypoints = read_features(features, name).keypoints
-        write_png(output, draw_keypoints(read_image(image_dir / name), keypoints))
+    keypoints = read_features(features, name).keypoints
+    write_png(output, draw_keypoints(read_image(image_dir / name), keypoints))
     logger.info("%d keypoints; wrote %s", len(keypoints), output)

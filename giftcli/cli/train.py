@@ -118,48 +118,45 @@ def train(
 ) -> None:
     """Train a descriptor on the images under IMAGE_DIR (synthetic homography pairs)."""
     from ..devices import resolve_device
-    from ..images import ImageError, list_images, read_name_list
+    from ..images import list_images, read_name_list
     from ..training.homography_modes import MOTION_MIXES
     from ..training.samples import SampleConfig
     from ..training.trainer import TrainConfig, Trainer
 
     setup_logging(quiet)
-    try:
-        names = list_images(image_dir, image_list)
-        if exclude_list is not None:
-            excluded = set(read_name_list(exclude_list))
-            names = [n for n in names if n not in excluded]
-        if len(names) < 2:
-            fail(f"{image_dir}: training needs at least 2 images, found {len(names)}")
-        config = TrainConfig(
-            model=model,
-            stage1_steps=stage1_steps,
-            stage2_steps=stage2_steps,
-            batch_size=batch_size,
-            seed=seed,
-            val_every=val_every,
-            checkpoint_every=checkpoint_every,
-            mining=mining,
-            sample=SampleConfig(
-                width=width,
-                height=height,
-                num_points=num_points,
-                grid_interval=grid_interval or max(2, round(16 * width / 640)),
-                modes=MOTION_MIXES[motion],
-            ),
-        )
-        trainer = Trainer(
-            config,
-            [image_dir / n for n in names],
-            run_dir or Path("runs") / model,
-            resolve_device(device),
-            val_dir=val_dir,
-            stage1_from=stage1_from,
-            progress=not quiet,
-        )
-        result = trainer.train(output, resume=resume)
-    except (ImageError, ValueError) as e:
-        fail(str(e))
+    names = list_images(image_dir, image_list)
+    if exclude_list is not None:
+        excluded = set(read_name_list(exclude_list))
+        names = [n for n in names if n not in excluded]
+    if len(names) < 2:
+        fail(f"{image_dir}: training needs at least 2 images, found {len(names)}")
+    config = TrainConfig(
+        model=model,
+        stage1_steps=stage1_steps,
+        stage2_steps=stage2_steps,
+        batch_size=batch_size,
+        seed=seed,
+        val_every=val_every,
+        checkpoint_every=checkpoint_every,
+        mining=mining,
+        sample=SampleConfig(
+            width=width,
+            height=height,
+            num_points=num_points,
+            grid_interval=grid_interval or max(2, round(16 * width / 640)),
+            modes=MOTION_MIXES[motion],
+        ),
+    )
+    trainer = Trainer(
+        config,
+        [image_dir / n for n in names],
+        run_dir or Path("runs") / model,
+        resolve_device(device),
+        val_dir=val_dir,
+        stage1_from=stage1_from,
+        progress=not quiet,
+    )
+    result = trainer.train(output, resume=resume)
     logger.info(
         "wrote %s (sha256 %s); validation %s",
         output,
