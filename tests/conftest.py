@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from giftcli.models import build_model
-from giftcli.weights import ARCHITECTURES, register_weights
+from giftcli.weights import ARCHITECTURES, WEIGHTS_ENV, register_weights
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -120,6 +120,13 @@ def random_weights_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
             {"note": "seeded random weights for tests"},
         )
     return directory
+
+
+@pytest.fixture
+def weights_env(monkeypatch, random_weights_dir) -> dict[str, str]:
+    """Seeded random weights for in-process runs; the same environment for subprocesses."""
+    monkeypatch.setenv(WEIGHTS_ENV, str(random_weights_dir))
+    return {**os.environ, WEIGHTS_ENV: str(random_weights_dir)}
 
 
 @pytest.fixture

@@ -1,13 +1,11 @@
-"""``gift extract`` end to end: layout, coordinates, bad input, resume, kill safety."""
+"""``gift extract`` end to end: layout, coordinates, bad input, resume (kills and other
+faults: test_faults.py)."""
 
 from __future__ import annotations
 
-import os
 import re
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import h5py
@@ -24,13 +22,6 @@ from giftcli.weights import WEIGHTS_ENV, load_model, read_manifest
 
 GIFT = [sys.executable, "-m", "giftcli"]
 FAST = ["--max-keypoints", "40", "-q"]
-
-
-@pytest.fixture
-def weights_env(monkeypatch, random_weights_dir) -> dict[str, str]:
-    """Seeded random weights for in-process runs; the same environment for subprocesses."""
-    monkeypatch.setenv(WEIGHTS_ENV, str(random_weights_dir))
-    return {**os.environ, WEIGHTS_ENV: str(random_weights_dir)}
 
 
 @pytest.fixture
@@ -199,51 +190,3 @@ def test_python_m_giftcli_help():
         [*GIFT, "extract", "--help"], capture_output=True, text=True, timeout=120
     )
     assert result.returncode == 0 and "--resize-max" in result.stdout
-
-
-def wait_for_staged(staging: Path, count: int, proc: subprocess.Popen, timeout: float) -> int:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and proc.poll() is None:
-        staged = len(list(staging.glob("*.npz")))
-        if staged >= count:
-            return staged
-        time.sleep(0.005)
-    raise AssertionError(f"the run ended or stalled before staging {count} images")
-
-
-@pytest.mark.parametrize("existing", [False, True], ids=["fresh", "resume"])
-def test_killed_run_leaves_valid_output_and_resumes(weights_env, tmp_path, existing):
-    root = tmp_path / "images"
-    total = 24
-    for i in range(total):
-        write_image(root / f"{i:02d}.png", make_texture(64, 96, seed=i))
-    out = tmp_path / "feats.h5"
-    args = [*GIFT, "extract", str(root), "-o", str(out), *FAST]
-    if existing:  # a complete earlier run on the first 4 images
-        (tmp_path / "first.txt").write_text("\n".join(f"{i:02d}.png" for i in range(4)))
-        subprocess.run(
-            [*args, "--image-list", str(tmp_path / "first.txt")], env=weights_env, check=True
-        )
-        done_before = {n: read_features(out, n).descriptors for n in list_h5_names(out)}
-    proc = subprocess.Popen(args, env=weights_env, stderr=subprocess.PIPE)
-    try:
-        staged = wait_for_staged(out.with_name("feats.h5.staging"), 3, proc, timeout=120)
-        proc.send_signal(signal.SIGKILL)
-    finally:
-        proc.kill()
-        proc.wait()
-    assert proc.returncode == -signal.SIGKILL and staged < total - (4 if existing else 0)
-    if existing:  # the earlier output is intact
-        assert list_h5_names(out) == sorted(done_before)
-        for name, desc in done_before.items():
-            np.testing.assert_array_equal(read_features(out, name).descriptors, desc)
-    elif out.exists():
-        for name in list_h5_names(out):
-            assert_valid_features(out, name, (96, 64))
-    rerun = subprocess.run(args, env=weights_env, capture_output=True, text=True, timeout=300)
-    assert rerun.returncode == 0, rerun.stderr
-    assert list_h5_names(out) == [f"{i:02d}.png" for i in range(total)]
-    for name in list_h5_names(out):
-        assert len(assert_valid_features(out, name, (96, 64)).keypoints) > 0
-    assert not out.with_name("feats.h5.staging").exists()
-    assert not list(tmp_path.glob("feats.h5.tmp-*"))
