@@ -317,9 +317,14 @@ class StagedH5Writer:
             self.commit()
 
     def commit(self) -> None:
-        """Merge staged groups into the output atomically (nothing new: nothing written)."""
+        """Merge staged groups into the output atomically.
+
+        Nothing staged, nothing written: a rerun with nothing to do leaves the output
+        as it is, and an output is never replaced by an empty one (a new output is
+        still created empty).
+        """
         staged = self._staged()
-        if not staged and not self.fresh:
+        if not staged and self.path.exists():
             return
         tmp = temporary_path(self.path)
         tmp.unlink(missing_ok=True)

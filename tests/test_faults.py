@@ -77,6 +77,13 @@ def wait_for(condition, proc: subprocess.Popen, timeout: float = 120) -> None:
     raise AssertionError("the run ended or stalled before the condition held")
 
 
+def lock_owner(out: Path) -> int | None:
+    try:
+        return int(out.with_name(out.name + ".lock").read_text())
+    except (FileNotFoundError, ValueError):  # no lock yet, or its pid not yet written
+        return None
+
+
 def dead_pid() -> int:
     proc = subprocess.Popen(["true"])
     proc.wait()
@@ -134,7 +141,7 @@ def test_a_second_matcher_fails_at_once(tmp_path):
     args = [*GIFT, "match", str(features), "-o", str(out), "-q"]  # -q: nothing fills the pipe
     first = subprocess.Popen(args, stderr=subprocess.PIPE, text=True)
     try:
-        wait_for(lambda: out.with_name("matches.h5.lock").exists(), first)
+        wait_for(lambda: lock_owner(out) == first.pid, first)
         first.send_signal(signal.SIGSTOP)
         second = subprocess.run(args, capture_output=True, text=True, timeout=300)
         assert second.returncode == 1

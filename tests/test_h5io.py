@@ -201,6 +201,37 @@ def test_overwrite_starts_afresh(tmp_path):
     assert read_features(path, "a.jpg").keypoints.shape == (7, 2)
 
 
+def test_an_unfinished_overwrite_never_replaces_the_output(tmp_path):
+    path = tmp_path / "feats.h5"
+    write(path, {"a.jpg": fake_features(2), "b.jpg": fake_features(2)})
+    before = path.read_bytes()
+    writer = StagedH5Writer(path, ATTRS, overwrite=True, commit_every=1)
+    writer.put("a.jpg", fake_features(5))  # a commit is due, but would drop b.jpg
+    assert path.read_bytes() == before
+    writer.abort()
+    assert path.read_bytes() == before
+    resumed = StagedH5Writer(path, ATTRS)  # without overwrite: finishes it
+    assert resumed.done_names() == {"a.jpg"}
+    resumed.put("c.jpg", fake_features(1))
+    resumed.close()
+    assert list_h5_names(path) == ["a.jpg", "c.jpg"]
+    StagedH5Writer(path, ATTRS, overwrite=True).close()  # an overwrite that made nothing
+    assert list_h5_names(path) == ["a.jpg", "c.jpg"]
+
+
+def test_abort_commits_what_only_adds(tmp_path):
+    path = tmp_path / "feats.h5"
+    writer = StagedH5Writer(path, ATTRS)
+    writer.abort()  # nothing done: nothing written, nothing left
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    write(path, {"a.jpg": fake_features(2)})
+    writer = StagedH5Writer(path, ATTRS)
+    writer.put("b.jpg", fake_features(3))
+    writer.abort()
+    assert list_h5_names(path) == ["a.jpg", "b.jpg"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["feats.h5"]
+
+
 def test_read_matches_either_order(tmp_path):
     path = tmp_path / "matches.h5"
     with h5py.File(path, "w") as f:
