@@ -17,6 +17,7 @@ import h5py
 import numpy as np
 import pycolmap
 import pytest
+import torch
 from click.testing import CliRunner
 from conftest import make_texture, write_image
 
@@ -26,7 +27,7 @@ from giftcli.descriptors import SIFTDescriptor, make_descriptor
 from giftcli.detectors import make_detector
 from giftcli.extraction import H5FeatureSink, describe_cost, extract_features, provenance
 from giftcli.h5io import list_h5_names, read_attrs, read_features
-from giftcli.images import ImageError, list_images, resized_size
+from giftcli.images import ImageError, list_images, read_image, resized_size
 from giftcli.locking import OutputBusyError, OutputLock
 from giftcli.memory import GB, DescribeCost, MemoryBudgetError, available_bytes
 
@@ -504,6 +505,25 @@ def test_memory_guard_refuses_with_the_resize_max_that_fits(weights_env, tmp_pat
     args[args.index("0")] = str(side)
     assert gift(*args, "--overwrite").exit_code == 0
     assert read_attrs(out)["resize_max"] == side == 540
+
+
+def test_an_image_out_of_gpu_memory_fails_alone(tmp_path, monkeypatch):
+    root = images(tmp_path / "images", 3)
+    describe = SIFTDescriptor.describe
+
+    def tight(self, image, keypoints):
+        if image.sum() == read_image(root / "01.png").sum():
+            raise torch.OutOfMemoryError("CUDA out of memory")
+        return describe(self, image, keypoints)
+
+    monkeypatch.setattr(SIFTDescriptor, "describe", tight)
+    result = gift("extract", root, "-o", tmp_path / "f.h5", *SIFT)
+    assert error_line(result) == "Error: 1 image(s) failed: 01.png"
+    assert (
+        f"gift: error: {root / '01.png'}: out of GPU memory describing it at 96x64 px; "
+        "use a smaller --resize-max" in result.stderr
+    )
+    assert list_h5_names(tmp_path / "f.h5") == ["00.png", "02.png"]
 
 
 def test_memory_estimates_and_what_is_available(tmp_path):
