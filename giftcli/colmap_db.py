@@ -34,13 +34,13 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import os
 import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import prepare_output, remove_stale_temporaries, temporary_path
 from .colmap_schema import (
     DEFAULT_SCHEMA,
     ColmapError,
@@ -250,8 +250,9 @@ class ColmapFeatureSink:
     transaction, so a crash never leaves half an image and a rerun resumes. An image
     already in the database without features (e.g. from COLMAP's own import) keeps
     its camera. With ``overwrite``, a fresh database is built beside the old one and
-    replaces it on :meth:`close`. A new database gets the tables of ``schema``; work on
-    a schema-3 one inside :func:`giftcli.colmap_schema.schema_kept`.
+    replaces it on :meth:`close` (:meth:`abort` deletes it and keeps the old one). A new
+    database gets the tables of ``schema``; work on a schema-3 one inside
+    :func:`giftcli.colmap_schema.schema_kept`.
 
     Raises:
         OutputMismatchError: the database holds features made with other settings.
@@ -270,15 +271,16 @@ class ColmapFeatureSink:
         self.path = Path(db_path)
         self.image_dir = Path(image_dir)
         self.attrs = dict(attrs)
-        self.work = self.path.with_name(self.path.name + ".overwrite") if overwrite else self.path
-        if overwrite:
-            remove_database(self.work)  # a crashed earlier --overwrite run
+        prepare_output(self.path)
+        remove_stale_temporaries(self.path)  # those of killed --overwrite runs
+        self.work = temporary_path(self.path) if overwrite else self.path
         if read_schema(self.work) is not None:
             self._check_resumable(read_db_attrs(self.work))
         elif schema == 3:
             create_schema3(self.work)
         _write_db_attrs(self.work, self.attrs)  # before pycolmap opens it (see above)
         self.db = pycolmap.Database.open(str(self.work))
+        self.written = 0  # images written by this run
 
     def _check_resumable(self, existing: dict) -> None:
         if not existing:
@@ -321,11 +323,20 @@ class ColmapFeatureSink:
             self.db.write_descriptors(
                 image_id, encode_descriptors(self.attrs["descriptor"], features.descriptors)
             )
+        self.written += 1
 
     def close(self) -> None:
         self.db.close()
         if self.work != self.path:
             replace_database(self.work, self.path)
+
+    def abort(self) -> None:
+        self.db.close()
+        if self.work != self.path:
+            remove_database(self.work)
+            logger.warning("%s: left as it was (--overwrite did not finish)", self.path)
+        elif self.written:
+            logger.warning("%s: %d more image(s) saved; a rerun resumes", self.path, self.written)
 
 
 # --- gift match --colmap-db ---------------------------------------------------------------
@@ -490,6 +501,7 @@ class ColmapMatchSink:
         except MatchInputError:
             self.db.close()
             raise
+        self.written = 0  # pairs written by this run
 
     def _check_keypoints(self, keypoint_counts: dict[str, int]) -> dict[str, int]:
         images = {image.name: image.image_id for image in self.db.read_all_images()}
@@ -518,10 +530,21 @@ class ColmapMatchSink:
         # -1 must go first: pycolmap would store it as 4294967295.
         pairs = matches0_to_pairs(matches0).astype(np.uint32)
         self.db.write_matches(self.ids[name0], self.ids[name1], pairs)
+        self.written += 1
 
     def close(self) -> None:
         self.db.close()
         verify_database(self.path, self.verification)
+
+    def abort(self) -> None:
+        self.db.close()
+        if self.written:
+            logger.warning(
+                "%s: %d more pair(s) matched and saved, not yet verified; a rerun matches "
+                "the rest and verifies them all",
+                self.path,
+                self.written,
+            )
 
 
 # --- gift import-colmap ---------------------------------------------------------------
@@ -590,6 +613,7 @@ def import_colmap(
     verification: VerificationOptions = VerificationOptions(),
     overwrite: bool = False,
     schema: int = DEFAULT_SCHEMA,
+    pairs_where: str = "the pairs",
 ) -> ImportReport:
     """Write features and matches into a new COLMAP database, then verify the pairs.
 
@@ -606,6 +630,7 @@ def import_colmap(
         pairs: the pairs to import (default: every pair in ``matches``).
         overwrite: replace an existing database.
         schema: 3 (COLMAP 3.x's tables) or 4 (pycolmap 4.x's); see :mod:`giftcli.colmap_schema`.
+        pairs_where: where ``pairs`` come from (e.g. the pairs file), for messages.
 
     Raises:
         ColmapError, MatchInputError: bad or inconsistent input (nothing written).
@@ -614,11 +639,12 @@ def import_colmap(
 
     database = Path(database)
     schema = resolve_schema(database, schema, overwrite=True)  # a new database: checks the choice
+    prepare_output(database)
     if database.exists() and not overwrite:
         raise ColmapError(f"{database}: already exists; pass --overwrite to replace it")
     source = H5FeatureSource(features)
     names = source.names()
-    where = str(matches) if pairs is None else "the pairs"
+    where = str(matches) if pairs is None else pairs_where
     pairs = dedup_pairs(read_match_pairs(matches, names) if pairs is None else pairs)
     check_same_features(read_attrs(matches), source.attrs, matches)
     shapes = validate_match_input(source, pairs, where)
@@ -633,8 +659,8 @@ def import_colmap(
         sizes[name] = (int(feats.image_size[0]), int(feats.image_size[1]))
     cameras = _cameras_for(features, sizes, image_dir, camera_model, single_camera, intrinsics)
 
-    tmp = database.with_name(f"{database.name}.tmp-{os.getpid()}")
-    remove_database(tmp)
+    tmp = temporary_path(database)
+    remove_stale_temporaries(database)  # those of killed runs, and a failed one of ours
     try:
         with pycolmap.Database.open(str(tmp)) as db, pycolmap.DatabaseTransaction(db):
             written: dict[int, tuple[int, int]] = {}

@@ -28,6 +28,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from .errors import GiftError
+
 SCHEMAS = (3, 4)
 DEFAULT_SCHEMA = 3
 """For new databases: the one both COLMAP 3.x (what distributions ship) and pycolmap 4.x read."""
@@ -105,7 +107,7 @@ PYCOLMAP_TABLES = ("rigs", "rig_sensors", "frames", "frame_data", "pose_priors")
 """The tables pycolmap 4.x adds; every other table (gift's provenance) is kept."""
 
 
-class ColmapError(ValueError):
+class ColmapError(GiftError, ValueError):
     """A database or intrinsics file that cannot be used; the message names the file."""
 
 

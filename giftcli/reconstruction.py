@@ -2,7 +2,9 @@
 
 The mapper writes its models into a temporary folder next to the output; the model
 with the most registered images is moved into place when mapping is over, so the
-output folder is either absent, the previous one, or a complete model.
+output folder is either absent, the previous one, or a complete model. One run at a
+time writes an output (:class:`giftcli.locking.OutputLock`); the temporary folders of
+killed runs are removed by the next one.
 """
 
 from __future__ import annotations
@@ -13,13 +15,16 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .atomic import prepare_output, remove_stale_temporaries, temporary_path
 from .colmap_db import open_database
 from .colmap_schema import schema_kept
+from .errors import GiftError
+from .locking import OutputLock
 
 logger = logging.getLogger("giftcli")
 
 
-class ReconstructionError(RuntimeError):
+class ReconstructionError(GiftError, RuntimeError):
     """Mapping that cannot start or produced no model; the message says why."""
 
 
@@ -64,13 +69,15 @@ def reconstruct(
     Raises:
         ColmapError: ``database`` is missing or not a database.
         ReconstructionError: no verified pairs, an existing output, or no model.
+        OutputBusyError: another process is writing ``output``.
     """
     import pycolmap
 
     database, output = Path(database), Path(output)
-    if output.exists() and any(output.iterdir()) and not overwrite:
-        raise ReconstructionError(f"{output}: exists and is not empty; pass --overwrite")
-    with schema_kept(database):  # mapping opens it: a schema-3 database keeps its tables
+    prepare_output(output)
+    with OutputLock(output), schema_kept(database):  # a schema-3 database keeps its tables
+        if output.exists() and any(output.iterdir()) and not overwrite:
+            raise ReconstructionError(f"{output}: exists and is not empty; pass --overwrite")
         with open_database(database) as db:
             num_images = db.num_images()
             num_verified = db.num_verified_image_pairs()
@@ -87,9 +94,9 @@ def reconstruct(
         options.ba_refine_focal_length = refine_intrinsics
         options.ba_refine_extra_params = refine_intrinsics
 
-        work = output.with_name(f"{output.name}.tmp-{os.getpid()}")
-        shutil.rmtree(work, ignore_errors=True)
-        work.mkdir(parents=True)
+        remove_stale_temporaries(output)  # those of killed runs, and a failed one of ours
+        work = temporary_path(output)
+        work.mkdir()
         try:
             models = pycolmap.incremental_mapping(str(database), str(image_dir), str(work), options)
             if not models:

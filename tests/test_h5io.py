@@ -102,6 +102,7 @@ def test_torn_staging_write_is_ignored(tmp_path, monkeypatch):
     with pytest.raises(OSError, match="killed"):
         writer.put("b.jpg", fake_features(3))
     monkeypatch.undo()
+    del writer  # the process died: its lock is gone
     resumed = StagedH5Writer(path, ATTRS)
     assert resumed.done_names() == {"a.jpg"}
     resumed.close()
@@ -114,6 +115,7 @@ def test_periodic_commits_and_resume(tmp_path):
     for i in range(3):
         writer.put(f"{i}.jpg", fake_features(2, seed=i))
     assert list_h5_names(path) == ["0.jpg", "1.jpg"]  # committed; 2.jpg only staged
+    del writer  # killed
     assert StagedH5Writer(path, ATTRS).done_names() == {"0.jpg", "1.jpg", "2.jpg"}
 
 
@@ -159,6 +161,7 @@ def test_failed_commit_keeps_the_old_output(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert list_h5_names(path) == ["old.jpg"]
     assert list(tmp_path.glob("feats.h5.tmp-*"))  # the half-made copy ...
+    del writer  # killed
     resumed = StagedH5Writer(path, ATTRS)
     assert not list(tmp_path.glob("feats.h5.tmp-*"))  # ... is cleaned up
     assert resumed.done_names() == {"old.jpg", "new.jpg"}
@@ -196,6 +199,37 @@ def test_overwrite_starts_afresh(tmp_path):
     assert list_h5_names(path) == ["a.jpg"]
     assert read_attrs(path)["descriptor"] == "sift"
     assert read_features(path, "a.jpg").keypoints.shape == (7, 2)
+
+
+def test_an_unfinished_overwrite_never_replaces_the_output(tmp_path):
+    path = tmp_path / "feats.h5"
+    write(path, {"a.jpg": fake_features(2), "b.jpg": fake_features(2)})
+    before = path.read_bytes()
+    writer = StagedH5Writer(path, ATTRS, overwrite=True, commit_every=1)
+    writer.put("a.jpg", fake_features(5))  # a commit is due, but would drop b.jpg
+    assert path.read_bytes() == before
+    writer.abort()
+    assert path.read_bytes() == before
+    resumed = StagedH5Writer(path, ATTRS)  # without overwrite: finishes it
+    assert resumed.done_names() == {"a.jpg"}
+    resumed.put("c.jpg", fake_features(1))
+    resumed.close()
+    assert list_h5_names(path) == ["a.jpg", "c.jpg"]
+    StagedH5Writer(path, ATTRS, overwrite=True).close()  # an overwrite that made nothing
+    assert list_h5_names(path) == ["a.jpg", "c.jpg"]
+
+
+def test_abort_commits_what_only_adds(tmp_path):
+    path = tmp_path / "feats.h5"
+    writer = StagedH5Writer(path, ATTRS)
+    writer.abort()  # nothing done: nothing written, nothing left
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    write(path, {"a.jpg": fake_features(2)})
+    writer = StagedH5Writer(path, ATTRS)
+    writer.put("b.jpg", fake_features(3))
+    writer.abort()
+    assert list_h5_names(path) == ["a.jpg", "b.jpg"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["feats.h5"]
 
 
 def test_read_matches_either_order(tmp_path):
