@@ -14,6 +14,10 @@ embedder is not cyclic, is centred on the detector's orientation:
   OpenCV's keypoint angle in degrees (positive angles in the group grid turn image
   content clockwise, OpenCV's angle turns the other way: hence the sign).
 
+With ``interpolate`` the start is not rounded: the window's features are interpolated
+linearly between the neighbouring whole-step windows, so that a descriptor changes
+smoothly with the measured scale and angle instead of jumping between 45-degree bins.
+
 A keypoint without a measured scale or orientation (the grid detector, user points:
 ``None``, a size <= 0 or an angle < 0) gets the fixed window's start: level 0, centre
 0 deg. A cyclic embedder (``gift-r``) is invariant to rotation shifts, so only its
@@ -39,6 +43,7 @@ class GroupWindow:
     mode: str = "fixed"
     depth: int = 8
     reference_size: float = 3.0
+    interpolate: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in WINDOWS:
@@ -47,13 +52,23 @@ class GroupWindow:
             raise ValueError(f"reference_size must be > 0, got {self.reference_size}")
 
     def to_dict(self) -> dict:
-        return {"mode": self.mode, "depth": self.depth, "reference_size": self.reference_size}
+        return {
+            "mode": self.mode,
+            "depth": self.depth,
+            "reference_size": self.reference_size,
+            "interpolate": self.interpolate,
+        }
 
     @classmethod
     def from_dict(cls, d: dict | None) -> GroupWindow:
         if not d:
             return cls()
-        return cls(str(d["mode"]), int(d["depth"]), float(d["reference_size"]))
+        return cls(
+            str(d["mode"]),
+            int(d["depth"]),
+            float(d["reference_size"]),
+            bool(d.get("interpolate", False)),
+        )
 
     def sample_grid(self, embed: GroupGrid) -> GroupGrid:
         """The group elements to warp the image by, for an embedder on ``embed``."""
@@ -94,45 +109,64 @@ def window_starts(
     angles: np.ndarray | None,
     count: int,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per-keypoint (scale start, rotation start) indices into the sampled grid.
+    """Per-keypoint (scale start, rotation start) positions in the sampled grid, in steps.
 
-    ``depth`` is the number of scale levels actually sampled (see :func:`usable_depth`).
+    Whole steps, or fractional ones with ``window.interpolate``. ``depth`` is the
+    number of scale levels actually sampled (see :func:`usable_depth`).
     """
-    scale_start = np.zeros(count, np.int64)
-    rot_start = np.zeros(count, np.int64)
+    scale_start = np.zeros(count, np.float64)
+    rot_start = np.zeros(count, np.float64)
     if window.mode == "fixed":
         return scale_start, rot_start
+    snap = (lambda x: x) if window.interpolate else np.rint
     if sizes is not None:
         sizes = np.asarray(sizes, np.float64)
         measured = sizes > 0
         octaves = np.log2(np.where(measured, sizes, 1.0) / window.reference_size)
-        levels = np.rint(octaves / np.log2(1.0 / embed.scale_step)).astype(np.int64)
-        scale_start = np.where(measured, np.clip(levels, 0, depth - embed.num_scales), 0)
+        levels = snap(octaves / np.log2(1.0 / embed.scale_step))
+        scale_start = np.where(measured, np.clip(levels, 0, depth - embed.num_scales), 0.0)
     if not embed.cyclic:
         step = rotation_step(embed)
         sampled = window.sample_grid(embed)
         zero = sampled.rotations_deg.index(0.0)
-        centre = np.zeros(count, np.int64)
+        centre = np.zeros(count, np.float64)
         if angles is not None:
             angles = np.asarray(angles, np.float64)
             oriented = angles >= 0
-            centre = np.where(oriented, np.rint(-np.where(oriented, angles, 0.0) / step), 0)
+            centre = np.where(oriented, snap(-np.where(oriented, angles, 0.0) / step), 0.0)
         half = embed.num_rotations // 2
-        rot_start = (zero + centre.astype(np.int64) - half) % sampled.num_rotations
+        rot_start = (zero + centre - half) % sampled.num_rotations
     return scale_start, rot_start
+
+
+def _gather(feats: torch.Tensor, s0: torch.Tensor, r0: torch.Tensor, embed: GroupGrid):
+    n, _, _, r_all = feats.shape
+    s_idx = s0[:, None] + torch.arange(embed.num_scales, device=feats.device)
+    r_idx = (r0[:, None] + torch.arange(embed.num_rotations, device=feats.device)) % r_all
+    rows = torch.arange(n, device=feats.device)[:, None, None]
+    return feats.permute(0, 2, 3, 1)[rows, s_idx[:, :, None], r_idx[:, None, :]]
 
 
 def select_windows(
     feats: torch.Tensor, scale_start: torch.Tensor, rot_start: torch.Tensor, embed: GroupGrid
 ) -> torch.Tensor:
-    """Gather each keypoint's (S, R) window out of (N, C, S', R') sampled group features.
+    """Each keypoint's (S, R) window out of (N, C, S', R') sampled group features.
 
-    Rotations wrap around (the sampled grid covers the full circle); scale windows
-    never leave the sampled levels (the starts are clipped).
+    Whole-step starts gather; fractional ones interpolate bilinearly between the four
+    neighbouring whole-step windows. Rotations wrap around (the sampled grid covers
+    the full circle); scale windows never leave the sampled levels (starts are clipped).
     """
-    n, _, _, r_all = feats.shape
-    s_idx = scale_start[:, None] + torch.arange(embed.num_scales, device=feats.device)
-    r_idx = (rot_start[:, None] + torch.arange(embed.num_rotations, device=feats.device)) % r_all
-    rows = torch.arange(n, device=feats.device)[:, None, None]
-    picked = feats.permute(0, 2, 3, 1)[rows, s_idx[:, :, None], r_idx[:, None, :]]
+    s_lo, r_lo = scale_start.floor(), rot_start.floor()
+    ws = (scale_start - s_lo).to(feats.dtype)[:, None, None, None]
+    wr = (rot_start - r_lo).to(feats.dtype)[:, None, None, None]
+    s_lo, r_lo = s_lo.long(), r_lo.long()
+    s_hi = (s_lo + 1).clamp(max=feats.shape[2] - embed.num_scales)
+    picked = _gather(feats, s_lo, r_lo, embed)
+    if bool((ws > 0).any() or (wr > 0).any()):
+        picked = (
+            (1 - ws) * (1 - wr) * picked
+            + (1 - ws) * wr * _gather(feats, s_lo, r_lo + 1, embed)
+            + ws * (1 - wr) * _gather(feats, s_hi, r_lo, embed)
+            + ws * wr * _gather(feats, s_hi, r_lo + 1, embed)
+        )
     return picked.permute(0, 3, 1, 2)
