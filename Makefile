@@ -25,7 +25,7 @@ colmap:
 		$$SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends colmap \
 		|| echo "make: could not install colmap; the tests that run it will be skipped"; }
 
-test: install colmap
+test: install colmap lint
 	$(BIN)/python -m pytest -q -rs
 
 test-slow: install
@@ -44,7 +44,10 @@ demo: install
 
 bench: install data
 	$(BIN)/python benchmarks/speed.py
+	$(BIN)/python benchmarks/train_speed.py
 	$(BIN)/python benchmarks/quality.py
+	$(BIN)/python benchmarks/scale_identity.py
+	$(BIN)/python benchmarks/dog_geometry.py
 
 clean:
 	rm -rf $(VENV) results build dist

@@ -212,10 +212,9 @@ def posed_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-@pytest.fixture(scope="session")
-def scene_matches(posed_scene: Path, tmp_path_factory: pytest.TempPathFactory):
-    """``(features.h5, matches.h5)``: DoG+SIFT features and exhaustive mutual-NN matches
-    of :func:`posed_scene` (read-only for tests: copy before modifying)."""
+def sift_features_and_matches(image_dir: Path, out: Path, max_keypoints: int):
+    """``(features.h5, matches.h5)`` in ``out``: DoG+SIFT features of ``image_dir`` and
+    exhaustive mutual-NN matches, through the pipeline's own steps."""
     from giftcli.descriptors import make_descriptor
     from giftcli.detectors import make_detector
     from giftcli.extraction import H5FeatureSink, extract_features, provenance
@@ -223,12 +222,20 @@ def scene_matches(posed_scene: Path, tmp_path_factory: pytest.TempPathFactory):
     from giftcli.matching import MatchConfig
     from giftcli.pairs import pairs_exhaustive
 
-    out = tmp_path_factory.mktemp("scene_matches")
-    detector, descriptor = make_detector("dog", max_keypoints=800), make_descriptor("sift")
+    detector = make_detector("dog", max_keypoints=max_keypoints)
+    descriptor = make_descriptor("sift")
     features, matches = out / "features.h5", out / "matches.h5"
     sink = H5FeatureSink(features, provenance(detector, descriptor, None))
-    extract_features(posed_scene / "images", sink, detector, descriptor)
+    extract_features(image_dir, sink, detector, descriptor)
     source = H5FeatureSource(features)
     sink = H5MatchSink(matches, match_provenance(source.attrs, MatchConfig()))
     match_pairs(source, pairs_exhaustive(source.names()), [sink])
     return features, matches
+
+
+@pytest.fixture(scope="session")
+def scene_matches(posed_scene: Path, tmp_path_factory: pytest.TempPathFactory):
+    """``(features.h5, matches.h5)``: DoG+SIFT features and exhaustive mutual-NN matches
+    of :func:`posed_scene` (read-only for tests: copy before modifying)."""
+    out = tmp_path_factory.mktemp("scene_matches")
+    return sift_features_and_matches(posed_scene / "images", out, 800)

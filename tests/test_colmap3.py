@@ -18,7 +18,12 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
-from conftest import database_tables, has_only_colmap3_tables, pose_errors
+from conftest import (
+    database_tables,
+    has_only_colmap3_tables,
+    pose_errors,
+    sift_features_and_matches,
+)
 
 from giftcli.cli import cli
 from giftcli.colmap_db import ColmapError, ColmapFeatureSource, import_colmap
@@ -29,12 +34,7 @@ from giftcli.colmap_schema import (
     rewrite_as_schema3,
     schema_kept,
 )
-from giftcli.descriptors import make_descriptor
-from giftcli.detectors import make_detector
-from giftcli.extraction import H5FeatureSink, extract_features, provenance
-from giftcli.match_features import H5FeatureSource, H5MatchSink, match_pairs, match_provenance
-from giftcli.matching import MatchConfig
-from giftcli.pairs import pairs_exhaustive
+from giftcli.match_features import H5FeatureSource
 from giftcli.pose_gt import read_colmap_model
 from giftcli.reconstruction import reconstruct
 
@@ -93,13 +93,7 @@ def demo_matches(tmp_path_factory: pytest.TempPathFactory):
     """``(features.h5, matches.h5, intrinsics.txt)`` of the 8-view demo scene: 1024 DoG
     keypoints with SIFT, exhaustive mutual-NN matches, the true cameras."""
     out = tmp_path_factory.mktemp("demo")
-    detector, descriptor = make_detector("dog", max_keypoints=1024), make_descriptor("sift")
-    features, matches = out / "features.h5", out / "matches.h5"
-    sink = H5FeatureSink(features, provenance(detector, descriptor, None))
-    extract_features(DEMO_SCENE / "images", sink, detector, descriptor)
-    source = H5FeatureSource(features)
-    sink = H5MatchSink(matches, match_provenance(source.attrs, MatchConfig()))
-    match_pairs(source, pairs_exhaustive(source.names()), [sink])
+    features, matches = sift_features_and_matches(DEMO_SCENE / "images", out, 1024)
     intrinsics = out / "intrinsics.txt"
     intrinsics.write_text(
         "".join(

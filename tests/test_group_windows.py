@@ -103,3 +103,22 @@ def test_detector_windows_follow_a_half_turn(random_weights_dir, rotated_pair):
     # measured: gift-dw 0.935, gift 0.02 (seeded random weights, 400 DoG keypoints)
     assert scores["gift-dw"] > 0.6
     assert scores["gift"] < 0.2
+
+
+def test_interpolated_windows_blend_the_neighbouring_steps():
+    window = GroupWindow("detector", interpolate=True)
+    sizes, angles = np.array([3.0 * 2**1.25, 3.0]), np.array([-1.0, 22.5])
+    scale_start, rot_start = window_starts(window, GIFT_GRID, 8, sizes, angles, 2)
+    np.testing.assert_allclose(scale_start, [1.25, 0.0])
+    np.testing.assert_allclose((rot_start + 2) % 8, [4.0, 3.5])  # 22.5 deg: half a step
+    feats = torch.randn(2, 3, 8, 8)
+    out = select_windows(
+        feats, torch.from_numpy(scale_start), torch.from_numpy(rot_start), GIFT_GRID
+    )
+    whole = [torch.tensor([1, 0]), torch.tensor([2, 0])]
+    r0 = torch.from_numpy(np.floor(rot_start)).long()
+    lo = select_windows(feats, whole[0], r0, GIFT_GRID)
+    hi_s = select_windows(feats, whole[1], r0, GIFT_GRID)
+    hi_r = select_windows(feats, whole[0], (r0 + 1) % 8, GIFT_GRID)
+    torch.testing.assert_close(out[0], 0.75 * lo[0] + 0.25 * hi_s[0])  # a quarter step up
+    torch.testing.assert_close(out[1], 0.5 * lo[1] + 0.5 * hi_r[1])  # half a step round

@@ -35,7 +35,7 @@ def _train(args: list[str]) -> None:
     assert result.exit_code == 0, result.output
 
 
-@pytest.mark.parametrize("model", ["gift", "vcnn"])
+@pytest.mark.parametrize("model", ["gift", "gift-dw", "vcnn"])
 def test_train_writes_loadable_weights_and_provenance(train_images, tmp_path, model) -> None:
     (tmp_path / "exclude.txt").write_text("# held out for validation\n\nheld_out.png\n")
     out = tmp_path / "w" / f"{model}.pt"
@@ -74,9 +74,12 @@ def test_train_writes_loadable_weights_and_provenance(train_images, tmp_path, mo
     np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
 
 
-def test_train_killed_and_resumed_gives_the_same_weights(train_images, tmp_path) -> None:
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_train_killed_and_resumed_gives_the_same_weights(train_images, tmp_path, precision):
     common = [
         str(train_images),
+        "--precision",
+        precision,
         "--model",
         "gift",
         "--stage1-steps",
@@ -119,5 +122,6 @@ def test_train_killed_and_resumed_gives_the_same_weights(train_images, tmp_path)
         for p in (straight, resumed)
     }
     assert sha[straight] == sha[resumed]
+    assert json.loads((run_b / "config.json").read_text())["precision"] == precision
     steps = [line.split(",")[:2] for line in log.read_text().splitlines()[1:]]
     assert steps == [["stage1", str(i)] for i in range(1, 7)] + [["stage2", "1"], ["stage2", "2"]]

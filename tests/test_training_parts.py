@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -14,7 +16,13 @@ from giftcli.training.homography_modes import (
     local_scale_rotation,
     sample_homography,
 )
-from giftcli.training.samples import ImagePool, SampleConfig, make_sample
+from giftcli.training.samples import (
+    SIMULATED_SIZES,
+    ImagePool,
+    SampleConfig,
+    make_sample,
+    simulate_detections,
+)
 from giftcli.training.schedule import exclusion_radius, learning_rate
 from giftcli.training.triplet_loss import exclusion_mask, mine_violator, triplet_loss
 
@@ -188,3 +196,17 @@ def test_sample_correspondences_follow_the_homography(tmp_path, texture) -> None
     scale, angle = local_scale_rotation(sample.H_0to1, sample.points0)
     np.testing.assert_array_equal(sample.scale_offset, np.rint(np.log(scale) / np.log(0.5)))
     np.testing.assert_array_equal(sample.rotation_offset, np.rint(angle / 45))
+    # simulated detections move with the homography's local scale and rotation
+    exact = simulate_detections(
+        sample, replace(cfg, window_noise=(0.0, 0.0)), np.random.default_rng(4)
+    )
+    n = len(sample.points0)
+    np.testing.assert_allclose(exact.sizes1[:n] / exact.sizes0, scale)
+    turn = (exact.angles1[:n] - exact.angles0 - angle + 180.0) % 360.0 - 180.0
+    np.testing.assert_allclose(turn, 0.0, atol=1e-9)
+    assert len(exact.sizes1) == len(exact.angles1) == n + rows * cols
+    lo, hi = SIMULATED_SIZES
+    assert (exact.sizes0 >= lo).all() and (exact.sizes0 <= hi).all()
+    noisy = simulate_detections(sample, cfg, np.random.default_rng(4))
+    spread = np.log2(noisy.sizes1[:n] / noisy.sizes0 / scale).std()
+    assert 0.05 < spread < 0.2  # cfg.window_noise[0] = 0.1 octave
