@@ -2,9 +2,10 @@
 
 Builds the four synthetic splits (illum, view, es, and er over the full circle) from the images in
 benchmarks/validation_images.txt (cached under results/validation/), runs PCK with DoG
-keypoints (1024 per image) shared by every descriptor (default: gift, gift-dw, gift-r, vcnn,
-sift), prints the markdown table and writes results/quality.{md,json}; then the two posed
-scenes ``zoom`` and ``rolled`` (benchmarks/posed_scenes.py) through ``gift pose-eval``'s code
+keypoints (1024 per image) shared by every descriptor (default: gift, gift-r, vcnn, sift;
+add gift-dw with ``--descriptors`` and a ``--weights`` folder that has it), prints the
+markdown table and writes results/quality.{md,json}; then the two posed scenes ``zoom``
+and ``rolled`` (benchmarks/posed_scenes.py) through ``gift pose-eval``'s code
 (consecutive pairs, same DoG keypoints for every descriptor; results/scenes/); then the
 rotation and scale sweeps on the first --sweep-images listed images
 (results/sweep_{rotation,scale}.{csv,png}). A descriptor without weights is reported as not
@@ -37,7 +38,7 @@ from giftcli.sweeps import sweep_pck, write_sweep
 from giftcli.synthetic import SPLITS, SYNTHETIC_SIZE, crop_to_size
 
 ROOT = Path(__file__).resolve().parents[1]
-DESCRIPTORS = "gift,gift-dw,gift-r,vcnn,sift"
+DESCRIPTORS = "gift,gift-r,vcnn,sift"
 MAX_KEYPOINTS = 1024
 SCENE_ROWS = (
     ("failed pairs", "num_failed", "{:.0f}"),

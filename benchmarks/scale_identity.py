@@ -59,7 +59,7 @@ def identity_rates(images: list[np.ndarray], descriptor, factors=FACTORS) -> lis
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", type=Path, help="weights folder with a manifest.json")
-    parser.add_argument("--descriptors", default="gift,gift-dw,gift-r,vcnn,sift")
+    parser.add_argument("--descriptors", default="gift,gift-r,vcnn,sift")
     parser.add_argument("--precision", default="auto")
     args = parser.parse_args()
     data = ROOT / "data" / "wallpapers"
