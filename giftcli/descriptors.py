@@ -21,7 +21,7 @@ from .networks import l2_normalize
 from .precision import DTYPES, resolve_precision
 from .weights import ARCHITECTURES, load_model
 
-DESCRIPTORS = ("gift", "gift-r", "vcnn", "sift")
+DESCRIPTORS = ("gift", "gift-dw", "gift-r", "vcnn", "sift")
 
 
 class LearnedDescriptor:

@@ -101,11 +101,11 @@ class GIFTModel(nn.Module):
             gfeats = compute_group_features(
                 self.extractor, image, keypoints, grid, device, batched=batched, dtype=dtype
             )
+        if window.mode == "fixed":
+            return gfeats
         scale_start, rot_start = window_starts(
             window, self.grid, grid.num_scales, sizes, angles, len(gfeats)
         )
-        if window.mode == "fixed":
-            return gfeats
         return select_windows(
             gfeats,
             torch.from_numpy(scale_start).to(device),
