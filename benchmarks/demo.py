@@ -18,12 +18,15 @@ import shutil
 import sys
 from pathlib import Path
 
-from giftcli.colmap_db import import_colmap
-from giftcli.descriptors import make_descriptor
-from giftcli.detectors import make_detector
-from giftcli.h5io import read_features
-from giftcli.images import read_image
-from giftcli.match_features import (
+from giftcli.evaluation.ground_truth import load_ground_truth
+from giftcli.evaluation.pictures import draw_matches, write_png
+from giftcli.evaluation.pose_eval import TABLE_ROWS, Extractor, evaluate_dataset, format_table
+from giftcli.features.descriptors import make_descriptor
+from giftcli.features.detectors import make_detector
+from giftcli.io.colmap.database import import_colmap
+from giftcli.io.hdf5 import read_features
+from giftcli.io.images import read_image
+from giftcli.matching.match_pairs import (
     H5FeatureSource,
     H5MatchSink,
     match_pairs,
@@ -31,14 +34,11 @@ from giftcli.match_features import (
     read_pair_matches,
     validate_match_input,
 )
-from giftcli.matching import MatchConfig
-from giftcli.pairs import pairs_exhaustive, write_pairs
-from giftcli.pose_eval import TABLE_ROWS, Extractor, evaluate_dataset, format_table
-from giftcli.pose_gt import load_ground_truth
-from giftcli.reconstruction import ReconstructionError, reconstruct
-from giftcli.relative_pose import estimate_relative_pose
-from giftcli.viz import draw_matches, write_png
-from giftcli.weights import WeightsError
+from giftcli.matching.mutual_nn import MatchConfig
+from giftcli.matching.pairs import pairs_exhaustive, write_pairs
+from giftcli.model.weights import WeightsError
+from giftcli.sfm.reconstruction import ReconstructionError, reconstruct
+from giftcli.sfm.relative_pose import estimate_relative_pose
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE = Path(__file__).resolve().parent / "demo_scene"

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from giftcli.detectors import DoGDetector
-from giftcli.images import read_image
-from giftcli.pair_sets import load_pairs
-from giftcli.synthetic import project_points
+from giftcli.data.homography_pairs import load_pairs
+from giftcli.data.synthetic_views import project_points
+from giftcli.features.detectors import DoGDetector
+from giftcli.io.images import read_image
 from giftcli.training.homography_modes import local_scale_rotation
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,6 +1,6 @@
 """The two posed benchmark scenes of ``make bench``: ``zoom`` and ``rolled``.
 
-Both are the room corner of :func:`giftcli.plane_scene.room_corner_quads` textured with
+Both are the room corner of :func:`giftcli.data.plane_scenes.room_corner_quads` textured with
 four held-out validation wallpapers (:data:`TEXTURES`, never trained on) and seen by 8
 cameras on an arc (640x480), rendered with sensor noise and JPEG compression:
 
@@ -24,16 +24,16 @@ import cv2
 import numpy as np
 
 from giftcli import __version__
-from giftcli.atomic import atomic_write_text
-from giftcli.images import read_image
-from giftcli.plane_scene import (
+from giftcli.data.plane_scenes import (
     TexturedQuad,
     look_at,
     orbit_cameras,
     room_corner_quads,
     write_posed_scene,
 )
-from giftcli.pose_gt import PosedImage, pinhole
+from giftcli.evaluation.ground_truth import PosedImage, pinhole
+from giftcli.io.images import read_image
+from giftcli.runtime.atomic import atomic_write_text
 
 TEXTURES = (
     "usr/share/backgrounds/mate/abstract/Elephants.jpg",

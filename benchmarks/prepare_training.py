@@ -1,7 +1,7 @@
 """Training inputs from the wallpaper packages: the training list and a validation pair set.
 
 Writes data/train_images.txt (every wallpaper group without a held-out image, see
-giftcli.wallpapers) and results/train_val/ (13 seeded pairs per split from the held-out
+giftcli.data.wallpapers) and results/train_val/ (13 seeded pairs per split from the held-out
 images of benchmarks/validation_images.txt; er over the full circle, as in the paper).
 """
 
@@ -9,10 +9,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from giftcli.atomic import atomic_write_text
-from giftcli.pair_sets import write_synthetic_set
-from giftcli.synthetic import SPLITS
-from giftcli.wallpapers import split_wallpapers
+from giftcli.data.homography_pairs import write_synthetic_set
+from giftcli.data.synthetic_views import SPLITS
+from giftcli.data.wallpapers import split_wallpapers
+from giftcli.runtime.atomic import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
 PAIRS_PER_SPLIT = 13

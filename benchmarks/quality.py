@@ -14,7 +14,7 @@ run and the others go on.
 
 from __future__ import annotations
 
-from giftcli.cpu_runtime import apply_cpu_runtime_defaults
+from giftcli.runtime.cpu_defaults import apply_cpu_runtime_defaults
 
 apply_cpu_runtime_defaults()  # before torch loads, as the `gift` command does
 
@@ -26,16 +26,16 @@ import click
 from posed_scenes import build_scenes
 
 from giftcli import __version__
-from giftcli.atomic import atomic_write_text
 from giftcli.cli.common import fail, load_descriptors, setup_logging
-from giftcli.detectors import DoGDetector
-from giftcli.images import ImageError, list_images, read_image
-from giftcli.matching import MatchConfig
-from giftcli.pair_sets import load_pairs, write_synthetic_set
-from giftcli.pck import evaluate_pck
-from giftcli.pose_eval import Extractor, evaluate_dataset, format_table
-from giftcli.sweeps import sweep_pck, write_sweep
-from giftcli.synthetic import SPLITS, SYNTHETIC_SIZE, crop_to_size
+from giftcli.data.homography_pairs import load_pairs, write_synthetic_set
+from giftcli.data.synthetic_views import SPLITS, SYNTHETIC_SIZE, crop_to_size
+from giftcli.evaluation.pck import evaluate_pck
+from giftcli.evaluation.pose_eval import Extractor, evaluate_dataset, format_table
+from giftcli.evaluation.sweeps import sweep_pck, write_sweep
+from giftcli.features.detectors import DoGDetector
+from giftcli.io.images import ImageError, list_images, read_image
+from giftcli.matching.mutual_nn import MatchConfig
+from giftcli.runtime.atomic import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
 DESCRIPTORS = "gift,gift-r,vcnn,sift"

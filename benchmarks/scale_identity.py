@@ -12,7 +12,7 @@ keep it below 100 % at f = 1 for descriptors that ignore orientation. Run by
 
 from __future__ import annotations
 
-from giftcli.cpu_runtime import apply_cpu_runtime_defaults
+from giftcli.runtime.cpu_defaults import apply_cpu_runtime_defaults
 
 apply_cpu_runtime_defaults()  # before torch loads, as the `gift` command does
 
@@ -24,9 +24,9 @@ import cv2
 import numpy as np
 
 from giftcli.cli.common import load_descriptors
-from giftcli.detectors import DoGDetector
-from giftcli.images import list_images, read_image
-from giftcli.synthetic import crop_to_size
+from giftcli.data.synthetic_views import crop_to_size
+from giftcli.features.detectors import DoGDetector
+from giftcli.io.images import list_images, read_image
 
 ROOT = Path(__file__).resolve().parents[1]
 FACTORS = (1.0, 0.5, 0.25)

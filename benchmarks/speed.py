@@ -16,7 +16,7 @@ them. docs/performance.md records a run.
 
 from __future__ import annotations
 
-from giftcli.cpu_runtime import apply_cpu_runtime_defaults
+from giftcli.runtime.cpu_defaults import apply_cpu_runtime_defaults
 
 apply_cpu_runtime_defaults()  # before torch loads, as the `gift` command does
 
@@ -37,14 +37,14 @@ import cv2
 import torch
 from torch import nn
 
-from giftcli.detectors import DoGDetector
-from giftcli.group_features import group_features_from_warps, sample_feature_map
-from giftcli.group_sampling import GIFT_GRID, GroupWarps, warp_group
-from giftcli.images import read_image, to_gray
-from giftcli.models import build_model
-from giftcli.networks import InstanceNorm, VanillaCNN, l2_normalize, normalize_image
-from giftcli.precision import cpu_has_native_bf16
-from giftcli.weights import ARCHITECTURES
+from giftcli.features.detectors import DoGDetector
+from giftcli.io.images import read_image, to_gray
+from giftcli.model.descriptor_models import build_model
+from giftcli.model.group_features import group_features_from_warps, sample_feature_map
+from giftcli.model.group_sampling import GIFT_GRID, GroupWarps, warp_group
+from giftcli.model.networks import InstanceNorm, VanillaCNN, l2_normalize, normalize_image
+from giftcli.model.precision import cpu_has_native_bf16
+from giftcli.model.weights import ARCHITECTURES
 
 ROOT = Path(__file__).resolve().parents[1]
 IMAGE = ROOT / "benchmarks" / "demo_scene" / "images" / "view00.jpg"

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from giftcli.models import build_model
-from giftcli.weights import ARCHITECTURES, WEIGHTS_ENV, register_weights
+from giftcli.model.descriptor_models import build_model
+from giftcli.model.weights import ARCHITECTURES, WEIGHTS_ENV, register_weights
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -198,8 +198,8 @@ def texture() -> np.ndarray:
 def posed_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A posed sequence: 5 rendered 320x240 views of textured planes (``images/*.png``)
     with their exact cameras as a COLMAP text model (``sparse/``)."""
-    from giftcli.plane_scene import orbit_cameras, render_view, room_corner_quads
-    from giftcli.pose_gt import write_colmap_model
+    from giftcli.data.plane_scenes import orbit_cameras, render_view, room_corner_quads
+    from giftcli.evaluation.ground_truth import write_colmap_model
 
     root = tmp_path_factory.mktemp("scene") / "planes"
     (root / "images").mkdir(parents=True)
@@ -215,12 +215,17 @@ def posed_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def sift_features_and_matches(image_dir: Path, out: Path, max_keypoints: int):
     """``(features.h5, matches.h5)`` in ``out``: DoG+SIFT features of ``image_dir`` and
     exhaustive mutual-NN matches, through the pipeline's own steps."""
-    from giftcli.descriptors import make_descriptor
-    from giftcli.detectors import make_detector
-    from giftcli.extraction import H5FeatureSink, extract_features, provenance
-    from giftcli.match_features import H5FeatureSource, H5MatchSink, match_pairs, match_provenance
-    from giftcli.matching import MatchConfig
-    from giftcli.pairs import pairs_exhaustive
+    from giftcli.features.descriptors import make_descriptor
+    from giftcli.features.detectors import make_detector
+    from giftcli.features.extraction import H5FeatureSink, extract_features, provenance
+    from giftcli.matching.match_pairs import (
+        H5FeatureSource,
+        H5MatchSink,
+        match_pairs,
+        match_provenance,
+    )
+    from giftcli.matching.mutual_nn import MatchConfig
+    from giftcli.matching.pairs import pairs_exhaustive
 
     detector = make_detector("dog", max_keypoints=max_keypoints)
     descriptor = make_descriptor("sift")

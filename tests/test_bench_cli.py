@@ -13,7 +13,7 @@ from click.testing import CliRunner
 from conftest import make_texture, write_image
 
 from giftcli.cli import cli
-from giftcli.pair_sets import format_homography, load_pairs
+from giftcli.data.homography_pairs import format_homography, load_pairs
 
 
 def run(*args: str):

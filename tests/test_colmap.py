@@ -11,7 +11,11 @@ import pycolmap
 import pytest
 from conftest import database_tables, has_only_colmap3_tables
 
-from giftcli.colmap_db import (
+from giftcli.evaluation.ground_truth import read_colmap_model
+from giftcli.features.descriptors import make_descriptor
+from giftcli.features.detectors import make_detector
+from giftcli.features.extraction import extract_features, provenance
+from giftcli.io.colmap.database import (
     ColmapError,
     ColmapFeatureSink,
     ColmapFeatureSource,
@@ -19,15 +23,11 @@ from giftcli.colmap_db import (
     import_colmap,
     read_intrinsics,
 )
-from giftcli.colmap_schema import read_schema, schema_kept
-from giftcli.descriptors import make_descriptor
-from giftcli.detectors import make_detector
-from giftcli.extraction import extract_features, provenance
-from giftcli.h5io import OutputMismatchError, read_features, read_matches
-from giftcli.images import read_image
-from giftcli.match_features import MatchInputError, match_pairs
-from giftcli.pairs import pairs_exhaustive
-from giftcli.pose_gt import read_colmap_model
+from giftcli.io.colmap.schema import read_schema, schema_kept
+from giftcli.io.hdf5 import OutputMismatchError, read_features, read_matches
+from giftcli.io.images import read_image
+from giftcli.matching.match_pairs import MatchInputError, match_pairs
+from giftcli.matching.pairs import pairs_exhaustive
 
 CALIBRATED = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
 UNDEFINED = pycolmap.TwoViewGeometryConfiguration.UNDEFINED

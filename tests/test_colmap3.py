@@ -26,17 +26,17 @@ from conftest import (
 )
 
 from giftcli.cli import cli
-from giftcli.colmap_db import ColmapError, ColmapFeatureSource, import_colmap
-from giftcli.colmap_schema import (
+from giftcli.evaluation.ground_truth import read_colmap_model
+from giftcli.io.colmap.database import ColmapError, ColmapFeatureSource, import_colmap
+from giftcli.io.colmap.schema import (
     SCHEMA3_USER_VERSION,
     read_schema,
     resolve_schema,
     rewrite_as_schema3,
     schema_kept,
 )
-from giftcli.match_features import H5FeatureSource
-from giftcli.pose_gt import read_colmap_model
-from giftcli.reconstruction import reconstruct
+from giftcli.matching.match_pairs import H5FeatureSource
+from giftcli.sfm.reconstruction import reconstruct
 
 DEMO_SCENE = Path(__file__).resolve().parents[1] / "benchmarks" / "demo_scene"
 COLMAP_ENV = {**os.environ, "QT_QPA_PLATFORM": "offscreen"}  # no display needed

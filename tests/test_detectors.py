@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import blob_image
 
-from giftcli.detectors import DoGDetector, GridDetector, Keypoints, make_detector
+from giftcli.features.detectors import DoGDetector, GridDetector, Keypoints, make_detector
 
 DOG_TOL_PX = 0.1
 """Blob centre error; measured <= 0.03 px (0.25 px without ``enable_precise_upscale``)."""

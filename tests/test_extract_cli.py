@@ -16,10 +16,10 @@ from conftest import blob_image, make_texture, write_bad_images, write_image
 
 from giftcli import __version__, images
 from giftcli.cli import cli
-from giftcli.h5io import list_h5_names, read_attrs, read_features
-from giftcli.images import list_images, read_image
-from giftcli.precision import DTYPES, resolve_precision
-from giftcli.weights import WEIGHTS_ENV, load_model, read_manifest
+from giftcli.io.hdf5 import list_h5_names, read_attrs, read_features
+from giftcli.io.images import list_images, read_image
+from giftcli.model.precision import DTYPES, resolve_precision
+from giftcli.model.weights import WEIGHTS_ENV, load_model, read_manifest
 
 GIFT = [sys.executable, "-m", "giftcli"]
 FAST = ["--max-keypoints", "40", "-q"]

@@ -21,15 +21,17 @@ import torch
 from click.testing import CliRunner
 from conftest import make_texture, write_image
 
-from giftcli import colmap_db, h5io, match_features
 from giftcli.cli import cli
-from giftcli.descriptors import SIFTDescriptor, make_descriptor
-from giftcli.detectors import make_detector
-from giftcli.extraction import H5FeatureSink, describe_cost, extract_features, provenance
-from giftcli.h5io import list_h5_names, read_attrs, read_features
-from giftcli.images import ImageError, list_images, read_image, resized_size
-from giftcli.locking import OutputBusyError, OutputLock
-from giftcli.memory import GB, DescribeCost, MemoryBudgetError, available_bytes
+from giftcli.features.descriptors import SIFTDescriptor, make_descriptor
+from giftcli.features.detectors import make_detector
+from giftcli.features.extraction import H5FeatureSink, describe_cost, extract_features, provenance
+from giftcli.io import hdf5
+from giftcli.io.colmap import database as colmap_db
+from giftcli.io.hdf5 import list_h5_names, read_attrs, read_features
+from giftcli.io.images import ImageError, list_images, read_image, resized_size
+from giftcli.matching import match_pairs as match_features
+from giftcli.runtime.memory_guard import GB, DescribeCost, MemoryBudgetError, available_bytes
+from giftcli.runtime.output_lock import OutputBusyError, OutputLock
 
 GIFT = [sys.executable, "-m", "giftcli"]
 SIFT = ["--descriptor", "sift", "--max-keypoints", "40", "-q"]
@@ -322,7 +324,7 @@ def test_a_full_disk_fails_in_one_line_and_keeps_what_was_done(tmp_path, monkeyp
             raise OSError(errno.ENOSPC, "No space left on device", str(file.name))
         savez(file, **arrays)
 
-    monkeypatch.setattr(h5io.np, "savez", full)
+    monkeypatch.setattr(hdf5.np, "savez", full)
     line = error_line(gift("extract", root, "-o", out, *SIFT))
     where = re.escape(f"{out}.staging/")
     assert re.fullmatch(rf"Error: {where}\w+\.npz\.tmp: No space left on device", line), line

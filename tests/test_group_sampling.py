@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import blob_image
 
-from giftcli.group_sampling import (
+from giftcli.model.group_sampling import (
     BLUR_KERNEL,
     BLUR_SIGMA,
     BORDER_VALUE,

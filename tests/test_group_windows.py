@@ -1,4 +1,4 @@
-"""Group windows placed at the detected scale and orientation (giftcli/group_windows.py)."""
+"""Group windows placed at the detected scale and orientation (giftcli/model/group_windows.py)."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import torch
 from conftest import make_texture
 from test_invariance import rotate_clockwise
 
-from giftcli.descriptors import make_descriptor
-from giftcli.detectors import DoGDetector, Keypoints
-from giftcli.group_sampling import GIFT_GRID, GIFT_R_GRID
-from giftcli.group_windows import GroupWindow, select_windows, usable_depth, window_starts
+from giftcli.features.descriptors import make_descriptor
+from giftcli.features.detectors import DoGDetector, Keypoints
+from giftcli.model.group_sampling import GIFT_GRID, GIFT_R_GRID
+from giftcli.model.group_windows import GroupWindow, select_windows, usable_depth, window_starts
 
 DETECTOR = GroupWindow("detector", depth=8, reference_size=3.0)
 

@@ -8,8 +8,8 @@ import h5py
 import numpy as np
 import pytest
 
-from giftcli import h5io
-from giftcli.h5io import (
+from giftcli.io import hdf5
+from giftcli.io.hdf5 import (
     OutputMismatchError,
     StagedH5Writer,
     features_datasets,
@@ -98,7 +98,7 @@ def test_torn_staging_write_is_ignored(tmp_path, monkeypatch):
         file.write(b"PK\x03\x04 half a zip")
         raise OSError("killed")
 
-    monkeypatch.setattr(h5io.np, "savez", killed_savez)
+    monkeypatch.setattr(hdf5.np, "savez", killed_savez)
     with pytest.raises(OSError, match="killed"):
         writer.put("b.jpg", fake_features(3))
     monkeypatch.undo()
@@ -155,7 +155,7 @@ def test_failed_commit_keeps_the_old_output(tmp_path, monkeypatch):
     def crash(src, dst):
         raise OSError("killed")
 
-    monkeypatch.setattr(h5io.os, "replace", crash)
+    monkeypatch.setattr(hdf5.os, "replace", crash)
     with pytest.raises(OSError, match="killed"):
         writer.commit()
     monkeypatch.undo()

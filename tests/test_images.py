@@ -8,8 +8,8 @@ import pytest
 from conftest import make_texture, write_bad_images, write_image
 from PIL import Image
 
-from giftcli import images
-from giftcli.images import ImageError, list_images, read_image, resize_max
+from giftcli.io import images
+from giftcli.io.images import ImageError, list_images, read_image, resize_max
 
 
 def test_list_images_recursive_case_insensitive(tmp_path):

@@ -21,9 +21,9 @@ import pytest
 import torch
 from conftest import make_texture
 
-from giftcli.group_features import compute_group_features
-from giftcli.group_sampling import BLUR_KERNEL, BLUR_SIGMA, group_affine
-from giftcli.weights import load_model
+from giftcli.model.group_features import compute_group_features
+from giftcli.model.group_sampling import BLUR_KERNEL, BLUR_SIGMA, group_affine
+from giftcli.model.weights import load_model
 
 CPU = torch.device("cpu")
 

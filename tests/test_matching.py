@@ -11,8 +11,8 @@ import h5py
 import numpy as np
 import pytest
 
-from giftcli.h5io import OutputMismatchError, StagedH5Writer, features_datasets, read_matches
-from giftcli.match_features import (
+from giftcli.io.hdf5 import OutputMismatchError, StagedH5Writer, features_datasets, read_matches
+from giftcli.matching.match_pairs import (
     H5FeatureSource,
     H5MatchSink,
     MatchInputError,
@@ -21,7 +21,7 @@ from giftcli.match_features import (
     read_match_pairs,
     validate_match_input,
 )
-from giftcli.matching import MatchConfig, mutual_nn_match
+from giftcli.matching.mutual_nn import MatchConfig, mutual_nn_match
 
 
 def unit(x: np.ndarray) -> np.ndarray:
@@ -113,7 +113,7 @@ def test_memory_stays_bounded_at_10k_keypoints():
     script = textwrap.dedent(
         """
         import resource, numpy as np, torch
-        from giftcli.matching import mutual_nn_match
+        from giftcli.matching.mutual_nn import mutual_nn_match
         torch.set_num_threads(2)
         rng = np.random.default_rng(0)
         n = 10_000

@@ -7,9 +7,9 @@ import pytest
 import torch
 from conftest import make_texture
 
-from giftcli.group_features import compute_group_features, group_features_from_warps
-from giftcli.group_sampling import GIFT_GRID, warp_group
-from giftcli.networks import (
+from giftcli.model.group_features import compute_group_features, group_features_from_warps
+from giftcli.model.group_sampling import GIFT_GRID, warp_group
+from giftcli.model.networks import (
     BilinearGroupEmbedder,
     GroupCNNBranch,
     GroupConv,
@@ -19,7 +19,7 @@ from giftcli.networks import (
     l2_normalize,
     normalize_image,
 )
-from giftcli.weights import load_model
+from giftcli.model.weights import load_model
 
 CPU = torch.device("cpu")
 

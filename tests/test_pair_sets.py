@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 from conftest import blob_image, centroid_near, make_texture, write_image
 
-from giftcli.images import read_image
-from giftcli.pair_sets import (
+from giftcli.data.homography_pairs import (
     PairSetError,
     adjust_homography,
     format_homography,
@@ -20,7 +19,8 @@ from giftcli.pair_sets import (
     write_pair_variants,
     write_synthetic_set,
 )
-from giftcli.synthetic import project_points, scale_homography, warp_homography
+from giftcli.data.synthetic_views import project_points, scale_homography, warp_homography
+from giftcli.io.images import read_image
 
 FULL = (800, 600)  # HPatches-like size, resized to 480x360 on reading
 BLOBS = np.stack(np.meshgrid(np.arange(150, 651, 100), np.arange(150, 451, 100)), -1).reshape(-1, 2)

@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from giftcli.h5io import StagedH5Writer, features_datasets
-from giftcli.images import ImageError
-from giftcli.pairs import (
+from giftcli.io.hdf5 import StagedH5Writer, features_datasets
+from giftcli.io.images import ImageError
+from giftcli.matching.pairs import (
     PairsError,
     pairs_exhaustive,
     pairs_sequential,

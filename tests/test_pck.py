@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from conftest import make_texture, write_image
 
-from giftcli import pck as pck_module
-from giftcli.descriptors import make_descriptor
-from giftcli.detectors import DoGDetector, Keypoints
-from giftcli.pair_sets import HomographyPair
-from giftcli.pck import DescribedImage, evaluate_pck, nearest_neighbours, score_pair
+from giftcli.data.homography_pairs import HomographyPair
+from giftcli.evaluation import pck as pck_module
+from giftcli.evaluation.pck import DescribedImage, evaluate_pck, nearest_neighbours, score_pair
+from giftcli.features.descriptors import make_descriptor
+from giftcli.features.detectors import DoGDetector, Keypoints
 
 SIZE = (200, 150)
 

@@ -13,7 +13,7 @@ from click.testing import CliRunner
 from conftest import has_only_colmap3_tables
 
 from giftcli.cli import cli
-from giftcli.h5io import read_attrs, read_matches
+from giftcli.io.hdf5 import read_attrs, read_matches
 
 COMMANDS = ["pairs", "match", "import-colmap", "reconstruct", "pose-eval", "viz"]
 

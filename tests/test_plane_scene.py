@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from conftest import make_texture
 
-from giftcli.plane_scene import orbit_cameras, room_corner_quads, write_posed_scene
-from giftcli.pose_gt import load_ground_truth
+from giftcli.data.plane_scenes import orbit_cameras, room_corner_quads, write_posed_scene
+from giftcli.evaluation.ground_truth import load_ground_truth
 
 
 def test_rolls_turn_each_camera_about_its_optical_axis():

@@ -12,8 +12,16 @@ import h5py
 import numpy as np
 import pytest
 
-from giftcli.matching import MatchConfig
-from giftcli.pose_eval import (
+from giftcli.evaluation.ground_truth import (
+    GroundTruthError,
+    load_ground_truth,
+    pinhole,
+    read_colmap_model,
+    read_strecha_camera,
+    relative_pose,
+    write_strecha_camera,
+)
+from giftcli.evaluation.pose_eval import (
     FAILED_DEG,
     PairResult,
     evaluate_dataset,
@@ -26,16 +34,8 @@ from giftcli.pose_eval import (
     translation_error_deg,
     write_results,
 )
-from giftcli.pose_gt import (
-    GroundTruthError,
-    load_ground_truth,
-    pinhole,
-    read_colmap_model,
-    read_strecha_camera,
-    relative_pose,
-    write_strecha_camera,
-)
-from giftcli.relative_pose import estimate_relative_pose
+from giftcli.matching.mutual_nn import MatchConfig
+from giftcli.sfm.relative_pose import estimate_relative_pose
 
 
 def rotation(axis, degrees) -> np.ndarray:

@@ -16,11 +16,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from giftcli.descriptors import make_descriptor
-from giftcli.detectors import DoGDetector
-from giftcli.images import read_image
-from giftcli.networks import relu_
-from giftcli.precision import cpu_has_native_bf16, resolve_precision
+from giftcli.features.descriptors import make_descriptor
+from giftcli.features.detectors import DoGDetector
+from giftcli.io.images import read_image
+from giftcli.model.networks import relu_
+from giftcli.model.precision import cpu_has_native_bf16, resolve_precision
 
 PAIR = Path(__file__).parent / "data" / "rot90"
 MIN_MEAN_COSINE = 0.999

@@ -8,11 +8,11 @@ import pycolmap
 import pytest
 from conftest import centroid_near, has_only_colmap3_tables, pose_errors
 
-from giftcli.colmap_db import ColmapError, import_colmap
-from giftcli.colmap_schema import read_schema
-from giftcli.plane_scene import TexturedQuad, look_at, render_view
-from giftcli.pose_gt import pinhole, read_colmap_model
-from giftcli.reconstruction import ReconstructionError, reconstruct
+from giftcli.data.plane_scenes import TexturedQuad, look_at, render_view
+from giftcli.evaluation.ground_truth import pinhole, read_colmap_model
+from giftcli.io.colmap.database import ColmapError, import_colmap
+from giftcli.io.colmap.schema import read_schema
+from giftcli.sfm.reconstruction import ReconstructionError, reconstruct
 
 
 def test_render_view_puts_texture_points_where_the_camera_projects_them():

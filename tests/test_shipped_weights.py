@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from giftcli.descriptors import make_descriptor
-from giftcli.detectors import DoGDetector
-from giftcli.images import read_image
-from giftcli.synthetic import project_points
-from giftcli.weights import read_manifest, weights_dir
+from giftcli.data.synthetic_views import project_points
+from giftcli.features.descriptors import make_descriptor
+from giftcli.features.detectors import DoGDetector
+from giftcli.io.images import read_image
+from giftcli.model.weights import read_manifest, weights_dir
 
 PAIR = Path(__file__).parent / "data" / "rot90"
 SHIPPED = ("gift", "gift-r", "vcnn")

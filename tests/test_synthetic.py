@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import blob_image, centroid_near, make_texture
 
-from giftcli.synthetic import (
+from giftcli.data.synthetic_views import (
     ER_MAX_DEG,
     HomographyConfig,
     crop_to_size,

@@ -16,7 +16,7 @@ from click.testing import CliRunner
 from conftest import make_texture
 
 from giftcli.cli import cli
-from giftcli.weights import load_model
+from giftcli.model.weights import load_model
 
 TINY = ["--width", "96", "--height", "72", "--num-points", "16", "--batch-size", "1", "-q"]
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from giftcli.synthetic import project_points
+from giftcli.data.synthetic_views import project_points
 from giftcli.training.homography_modes import (
     AUTHORS_MODES,
     MOTION_MIXES,

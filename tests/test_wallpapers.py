@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 from conftest import make_texture, write_image
 
-from giftcli.images import ImageError
-from giftcli.wallpapers import (
+from giftcli.data.wallpapers import (
     NEAR_DUPLICATE_CORRELATION,
     image_fingerprint,
     name_key,
     scan_wallpapers,
     split_wallpapers,
 )
+from giftcli.io.images import ImageError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -129,7 +129,7 @@ def test_committed_validation_list_has_no_twin_in_training() -> None:
     root = REPO / "data" / "wallpapers"
     split = split_wallpapers(root, REPO / "benchmarks" / "validation_images.txt")
     assert 12 <= len(split.validation) <= 16
-    from giftcli.images import read_image
+    from giftcli.io.images import read_image
 
     held = {p.resolve() for p in split.validation}
     val_keys = {name_key(p.relative_to(root).as_posix()) for p in split.validation}

@@ -11,8 +11,8 @@ import pytest
 import torch
 from conftest import make_texture
 
-from giftcli.models import build_model
-from giftcli.weights import (
+from giftcli.model.descriptor_models import build_model
+from giftcli.model.weights import (
     ARCHITECTURES,
     WEIGHTS_ENV,
     WeightsError,

@@ -8,7 +8,7 @@ from __future__ import annotations
 import click
 
 from .. import __version__
-from ..cpu_runtime import apply_cpu_runtime_defaults
+from ..runtime.cpu_defaults import apply_cpu_runtime_defaults
 from .bench import bench
 from .common import DEBUG_ENV, GiftGroup
 from .extract import extract

@@ -133,10 +133,10 @@ def pck(
     folder of pair folders holding 1.png 2.png H_1_2 (e.g. `gift bench make-synthetic`
     output). Keypoints are detected once per image and shared by all descriptors.
     """
-    from ..atomic import atomic_write_text
-    from ..detectors import make_detector
-    from ..pair_sets import load_pairs
-    from ..pck import evaluate_pck
+    from ..data.homography_pairs import load_pairs
+    from ..evaluation.pck import evaluate_pck
+    from ..features.detectors import make_detector
+    from ..runtime.atomic import atomic_write_text
 
     setup_logging(quiet)
     pairs = load_pairs(data)
@@ -227,8 +227,8 @@ def make_synthetic(
     quiet: bool,
 ) -> None:
     """Build seeded illum / view / es / er pair sets from the images in IMAGE_DIR."""
-    from ..images import list_images
-    from ..pair_sets import load_pairs, write_pair_variants, write_synthetic_set
+    from ..data.homography_pairs import load_pairs, write_pair_variants, write_synthetic_set
+    from ..io.images import list_images
 
     setup_logging(quiet)
     if from_pairs:
@@ -327,10 +327,10 @@ def sweep(
     quiet: bool,
 ) -> None:
     """PCK as rotation (0-180 deg) and scale (1x-4x) grow, as CSV, PNG plot and table."""
-    from ..detectors import make_detector
-    from ..images import list_images, read_image
-    from ..sweeps import sweep_pck, write_sweep
-    from ..synthetic import crop_to_size
+    from ..data.synthetic_views import crop_to_size
+    from ..evaluation.sweeps import sweep_pck, write_sweep
+    from ..features.detectors import make_detector
+    from ..io.images import list_images, read_image
 
     setup_logging(quiet)
     names = list_images(image_dir, image_list)[:num_images]

@@ -2,7 +2,7 @@
 
 The policy, applied once for all commands by :class:`GiftGroup`:
 
-- a failure the user can act on (:class:`giftcli.errors.GiftError`, or the system
+- a failure the user can act on (:class:`giftcli.runtime.errors.GiftError`, or the system
   refusing a write: no space, read-only, permission) prints one line
   ``Error: <path>: <what is wrong>`` and exits with status 1;
 - a usage mistake (options that do not fit together) exits with status 2;
@@ -21,7 +21,7 @@ from typing import NoReturn
 
 import click
 
-from ..errors import GiftError
+from ..runtime.errors import GiftError
 
 logger = logging.getLogger("giftcli")
 
@@ -121,9 +121,9 @@ def load_descriptors(
         ValueError: an unknown name.
         DeviceError: a device that is not there.
     """
-    from ..descriptors import make_descriptor
-    from ..devices import resolve_device
-    from ..weights import WeightsError
+    from ..features.descriptors import make_descriptor
+    from ..model.weights import WeightsError
+    from ..runtime.devices import resolve_device
 
     resolved = resolve_device(device)
     descriptors, unavailable = [], {}

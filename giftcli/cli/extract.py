@@ -102,11 +102,11 @@ def extract(
     quiet: bool,
 ) -> None:
     """Detect keypoints and describe them for every image under IMAGE_DIR."""
-    from ..descriptors import make_descriptor
-    from ..detectors import make_detector
-    from ..devices import resolve_device
-    from ..extraction import H5FeatureSink, TeeSink, extract_features, provenance
-    from ..memory import GB
+    from ..features.descriptors import make_descriptor
+    from ..features.detectors import make_detector
+    from ..features.extraction import H5FeatureSink, TeeSink, extract_features, provenance
+    from ..runtime.devices import resolve_device
+    from ..runtime.memory_guard import GB
 
     setup_logging(quiet)
     if output is None and colmap_db is None:
@@ -123,8 +123,8 @@ def extract(
                 sinks.append(H5FeatureSink(output, attrs, overwrite=overwrite))
                 opened.callback(sinks[-1].abort)
             if colmap_db is not None:
-                from ..colmap_db import ColmapFeatureSink
-                from ..colmap_schema import schema_kept
+                from ..io.colmap.database import ColmapFeatureSink
+                from ..io.colmap.schema import schema_kept
 
                 schema = stack.enter_context(schema_kept(colmap_db, colmap_schema, overwrite))
                 sinks.append(

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from ..relative_pose import DEFAULT_THRESHOLD_PX
+from ..sfm.relative_pose import DEFAULT_THRESHOLD_PX
 from .common import (
     colmap_schema_option,
     device_option,
@@ -65,7 +65,7 @@ def pairs(source: Path, output: Path, exhaustive: bool, sequential: int | None, 
     SOURCE is a folder of images, a features file, or a text list of image names
     (one per line; its order is the sequence order for --sequential).
     """
-    from ..pairs import pairs_exhaustive, pairs_sequential, read_image_names, write_pairs
+    from ..matching.pairs import pairs_exhaustive, pairs_sequential, read_image_names, write_pairs
 
     setup_logging(quiet)
     if exhaustive and sequential:
@@ -109,16 +109,16 @@ def match(
     quiet: bool,
 ) -> None:
     """Mutual nearest-neighbour matching of FEATURES over image pairs."""
-    from ..devices import resolve_device
-    from ..match_features import (
+    from ..matching.match_pairs import (
         H5FeatureSource,
         H5MatchSink,
         match_pairs,
         match_provenance,
         validate_match_input,
     )
-    from ..matching import MatchConfig
-    from ..pairs import pairs_exhaustive, read_pairs
+    from ..matching.mutual_nn import MatchConfig
+    from ..matching.pairs import pairs_exhaustive, read_pairs
+    from ..runtime.devices import resolve_device
 
     setup_logging(quiet)
     if features is None and colmap_db is None:
@@ -132,14 +132,14 @@ def match(
     with contextlib.ExitStack() as stack:
         config = MatchConfig(ratio, max_distance)
         if colmap_db is not None:
-            from ..colmap_schema import schema_kept
+            from ..io.colmap.schema import schema_kept
 
             # First in, last out: after every pycolmap connection below has closed.
             stack.enter_context(schema_kept(colmap_db, colmap_schema))
         if features is not None:
             source = H5FeatureSource(features)
         else:
-            from ..colmap_db import ColmapFeatureSource
+            from ..io.colmap.database import ColmapFeatureSource
 
             _colmap_logging(quiet)
             source = ColmapFeatureSource(colmap_db)
@@ -156,7 +156,7 @@ def match(
                 sinks.append(H5MatchSink(output, attrs, overwrite=overwrite))
                 opened.callback(sinks[-1].abort)
             if colmap_db is not None:
-                from ..colmap_db import ColmapMatchSink, VerificationOptions
+                from ..io.colmap.database import ColmapMatchSink, VerificationOptions
 
                 _colmap_logging(quiet)
                 used = {n for p in pair_list for n in p}
@@ -230,10 +230,10 @@ def import_colmap(
     quiet: bool,
 ) -> None:
     """Write FEATURES and MATCHES into a new COLMAP database and verify the pairs."""
-    from ..colmap_db import VerificationOptions
-    from ..colmap_db import import_colmap as run_import
-    from ..colmap_schema import DEFAULT_SCHEMA
-    from ..pairs import read_pairs
+    from ..io.colmap.database import VerificationOptions
+    from ..io.colmap.database import import_colmap as run_import
+    from ..io.colmap.schema import DEFAULT_SCHEMA
+    from ..matching.pairs import read_pairs
 
     setup_logging(quiet)
     if reconstruct_to is not None and image_dir is None:
@@ -275,7 +275,7 @@ def _reconstruct(
     text: bool,
     overwrite: bool,
 ) -> None:
-    from ..reconstruction import reconstruct as run_mapping
+    from ..sfm.reconstruction import reconstruct as run_mapping
 
     report = run_mapping(
         database,
@@ -408,11 +408,11 @@ def pose_eval(
     DATASET is a sequence (images/ with Strecha .camera files, or images/ and a COLMAP
     model in sparse/) or a folder of such sequences.
     """
-    from ..descriptors import make_descriptor
-    from ..detectors import make_detector
-    from ..devices import resolve_device
-    from ..matching import MatchConfig
-    from ..pose_eval import PAIR_MODES, Extractor, evaluate_dataset, format_table
+    from ..evaluation.pose_eval import PAIR_MODES, Extractor, evaluate_dataset, format_table
+    from ..features.descriptors import make_descriptor
+    from ..features.detectors import make_detector
+    from ..matching.mutual_nn import MatchConfig
+    from ..runtime.devices import resolve_device
 
     setup_logging(quiet)
     if matches is not None and features is None:
@@ -490,11 +490,11 @@ def viz_matches(
     quiet: bool,
 ) -> None:
     """Draw the matches of NAME0 and NAME1: inliers green, outliers red."""
-    from ..h5io import read_features
-    from ..images import read_image
-    from ..match_features import read_pair_matches
-    from ..relative_pose import fundamental_inliers
-    from ..viz import draw_matches, write_png
+    from ..evaluation.pictures import draw_matches, write_png
+    from ..io.hdf5 import read_features
+    from ..io.images import read_image
+    from ..matching.match_pairs import read_pair_matches
+    from ..sfm.relative_pose import fundamental_inliers
 
     setup_logging(quiet)
     k0 = read_features(features, name0).keypoints
@@ -522,9 +522,9 @@ def viz_matches(
 @quiet_option
 def viz_keypoints(image_dir: Path, features: Path, name: str, output: Path, quiet: bool) -> None:
     """Draw the keypoints of image NAME."""
-    from ..h5io import read_features
-    from ..images import read_image
-    from ..viz import draw_keypoints, write_png
+    from ..evaluation.pictures import draw_keypoints, write_png
+    from ..io.hdf5 import read_features
+    from ..io.images import read_image
 
     setup_logging(quiet)
     keypoints = read_features(features, name).keypoints

@@ -131,9 +131,9 @@ def train(
     quiet: bool,
 ) -> None:
     """Train a descriptor on the images under IMAGE_DIR (synthetic homography pairs)."""
-    from ..devices import resolve_device
-    from ..images import list_images, read_name_list
-    from ..precision import resolve_precision
+    from ..io.images import list_images, read_name_list
+    from ..model.precision import resolve_precision
+    from ..runtime.devices import resolve_device
     from ..training.homography_modes import MOTION_MIXES
     from ..training.samples import SampleConfig
     from ..training.trainer import TrainConfig, Trainer

@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from ..synthetic import truncated_normal
+from ..data.synthetic_views import truncated_normal
 
 
 @dataclass(frozen=True)
@@ -122,7 +122,7 @@ def local_scale_rotation(H: np.ndarray, points: np.ndarray) -> tuple[np.ndarray,
     """Scale and rotation (deg) of the local affine approximation of H at each point.
 
     The rotation is the angle of the polar factor of the Jacobian, in the group
-    convention of :mod:`giftcli.group_sampling` (positive = clockwise on screen).
+    convention of :mod:`giftcli.model.group_sampling` (positive = clockwise on screen).
     """
     pts = np.asarray(points, np.float64).reshape(-1, 2)
     p = np.hstack([pts, np.ones((len(pts), 1))])

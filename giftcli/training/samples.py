@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..images import read_image, resize_max, to_gray
-from ..synthetic import project_points, truncated_normal, warp_homography
+from ..data.synthetic_views import project_points, truncated_normal, warp_homography
+from ..io.images import read_image, resize_max, to_gray
 from .homography_modes import AUTHORS_MODES, MotionMode, local_scale_rotation, sample_homography
 from .photometric import augment
 

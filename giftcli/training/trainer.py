@@ -25,14 +25,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..atomic import atomic_write_text
-from ..group_features import group_features_from_warps
-from ..group_sampling import GIFT_GRID, GroupGrid, warp_group
-from ..models import GIFTModel, VCNNModel, build_model, cnn_descriptors, describe_with_cnn
-from ..networks import VanillaCNN
-from ..precision import DTYPES
-from ..progress import progress_bar
-from ..weights import ARCHITECTURES, register_weights, save_torch_atomic
+from ..model.descriptor_models import (
+    GIFTModel,
+    VCNNModel,
+    build_model,
+    cnn_descriptors,
+    describe_with_cnn,
+)
+from ..model.group_features import group_features_from_warps
+from ..model.group_sampling import GIFT_GRID, GroupGrid, warp_group
+from ..model.networks import VanillaCNN
+from ..model.precision import DTYPES
+from ..model.weights import ARCHITECTURES, register_weights, save_torch_atomic
+from ..runtime.atomic import atomic_write_text
+from ..runtime.progress import progress_bar
 from .samples import ImagePool, SampleConfig, TrainingSample, make_sample, simulate_detections
 from .schedule import exclusion_radius, learning_rate
 from .triplet_loss import (
@@ -227,7 +233,7 @@ class Trainer:
         self.pool: ImagePool | None = None
 
     def _load_val(self, val_dir: Path) -> list:
-        from ..pair_sets import load_pairs
+        from ..data.homography_pairs import load_pairs
 
         pairs = load_pairs(val_dir)
         per_split: dict[str, list] = {}
@@ -240,8 +246,8 @@ class Trainer:
         """Mean PCK@5 over the validation splits (None without a validation set)."""
         if not self.val_pairs:
             return None
-        from ..detectors import DoGDetector
-        from ..pck import evaluate_pck
+        from ..evaluation.pck import evaluate_pck
+        from ..features.detectors import DoGDetector
 
         report = evaluate_pck(
             self.val_pairs,

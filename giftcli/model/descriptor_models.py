@@ -1,0 +1,184 @@
+"""Learned descriptor models (GIFT, GIFT-R, VCNN) built from their architecture settings."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from .group_features import compute_group_features, sample_feature_map
+from .group_sampling import GroupGrid
+from .group_windows import GroupWindow, select_windows, usable_depth, window_starts
+from .networks import BilinearGroupEmbedder, VanillaCNN, l2_normalize, normalize_image
+
+KEYPOINT_CHUNK = 4096
+"""Keypoints embedded per group-CNN pass: bounds memory for dense keypoint sets."""
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    """Architecture of a learned descriptor; stored with its weights in the manifest.
+
+    ``kind`` is ``"gift"`` (group features + group CNNs + bilinear pooling) or
+    ``"vcnn"`` (a plain CNN feature map sampled at the keypoints). ``grid`` is the
+    embedder's group grid and ``window`` where it sits in the sampled group
+    (giftcli/model/group_windows.py).
+    """
+
+    kind: str
+    cnn_channels: tuple[int, ...]
+    cnn_pool_after: tuple[int, ...]
+    grid: GroupGrid | None = None
+    alpha: int = 8
+    beta: int = 16
+    window: GroupWindow = GroupWindow()
+
+    def to_dict(self) -> dict:
+        d = {
+            "kind": self.kind,
+            "cnn_channels": list(self.cnn_channels),
+            "cnn_pool_after": list(self.cnn_pool_after),
+        }
+        if self.kind == "gift":
+            d.update(grid=self.grid.to_dict(), alpha=self.alpha, beta=self.beta)
+            d["window"] = self.window.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelSettings:
+        kind = d.get("kind")
+        if kind not in ("gift", "vcnn"):
+            raise ValueError(f"unknown model kind {kind!r}; expected 'gift' or 'vcnn'")
+        return cls(
+            kind=kind,
+            cnn_channels=tuple(int(c) for c in d["cnn_channels"]),
+            cnn_pool_after=tuple(int(p) for p in d["cnn_pool_after"]),
+            grid=GroupGrid.from_dict(d["grid"]) if kind == "gift" else None,
+            alpha=int(d.get("alpha", 8)),
+            beta=int(d.get("beta", 16)),
+            window=GroupWindow.from_dict(d.get("window")),
+        )
+
+
+class GIFTModel(nn.Module):
+    """Vanilla CNN over the group warps, then the bilinear group embedder."""
+
+    def __init__(self, settings: ModelSettings) -> None:
+        super().__init__()
+        self.settings = settings
+        self.grid = settings.grid
+        self.extractor = VanillaCNN(settings.cnn_channels, settings.cnn_pool_after)
+        self.embedder = BilinearGroupEmbedder(
+            self.extractor.out_channels,
+            settings.alpha,
+            settings.beta,
+            settings.grid.cyclic,
+        )
+        self.dim = self.embedder.out_dim
+
+    def window_features(
+        self,
+        image: np.ndarray,
+        keypoints: np.ndarray,
+        sizes: np.ndarray | None = None,
+        angles: np.ndarray | None = None,
+        batched: bool = True,
+        dtype: torch.dtype = torch.float32,
+    ) -> torch.Tensor:
+        """(N, C, S, R) float32 group features of each keypoint's window (no grad)."""
+        device = next(self.parameters()).device
+        window = self.settings.window
+        grid = window.sample_grid(self.grid)
+        if window.mode == "detector":
+            height, width = image.shape[:2]
+            depth = usable_depth(width, height, grid, self.extractor.stride)
+            grid = GroupGrid(
+                max(depth, self.grid.num_scales), grid.scale_step, grid.rotations_deg, True
+            )
+        with torch.no_grad():
+            gfeats = compute_group_features(
+                self.extractor, image, keypoints, grid, device, batched=batched, dtype=dtype
+            )
+        if window.mode == "fixed":
+            return gfeats
+        scale_start, rot_start = window_starts(
+            window, self.grid, grid.num_scales, sizes, angles, len(gfeats)
+        )
+        return select_windows(
+            gfeats,
+            torch.from_numpy(scale_start).to(device),
+            torch.from_numpy(rot_start).to(device),
+            self.grid,
+        )
+
+    @torch.no_grad()
+    def describe(
+        self,
+        image: np.ndarray,
+        keypoints: np.ndarray,
+        sizes: np.ndarray | None = None,
+        angles: np.ndarray | None = None,
+        batched: bool = True,
+        dtype: torch.dtype = torch.float32,
+    ) -> np.ndarray:
+        """(H, W, 3) uint8 RGB + (N, 2) keypoints -> (N, D) float32 unit descriptors.
+
+        ``sizes``/``angles`` (OpenCV's keypoint diameter and angle) place the
+        ``detector`` group windows; ``dtype`` is the compute precision.
+        """
+        gfeats = self.window_features(image, keypoints, sizes, angles, batched, dtype)
+        chunks = [self.embedder(c.to(dtype)) for c in gfeats.split(KEYPOINT_CHUNK)]
+        out = torch.cat(chunks) if chunks else gfeats.new_zeros(0, self.dim)
+        return out.cpu().numpy().astype(np.float32)
+
+
+class VCNNModel(nn.Module):
+    """The paper's VCNN baseline: one CNN pass, descriptors read off its feature map."""
+
+    def __init__(self, settings: ModelSettings) -> None:
+        super().__init__()
+        self.settings = settings
+        self.extractor = VanillaCNN(settings.cnn_channels, settings.cnn_pool_after)
+        self.dim = self.extractor.out_channels
+
+    def describe(
+        self,
+        image: np.ndarray,
+        keypoints: np.ndarray,
+        sizes: np.ndarray | None = None,
+        angles: np.ndarray | None = None,
+        dtype: torch.dtype = torch.float32,
+    ) -> np.ndarray:
+        """(H, W, 3) uint8 RGB + (N, 2) keypoints -> (N, D) float32 unit descriptors.
+
+        ``sizes``/``angles`` are accepted for a uniform interface and not used.
+        """
+        return describe_with_cnn(self.extractor, image, keypoints, dtype)
+
+
+def cnn_descriptors(
+    cnn: VanillaCNN, image: np.ndarray, keypoints: np.ndarray, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
+    """(N, C) L2-normalised descriptors read off one CNN pass at the keypoints (with grad)."""
+    device = next(cnn.parameters()).device
+    batch = torch.from_numpy(np.ascontiguousarray(image[None])).to(device)
+    fmap = cnn(normalize_image(batch, dtype))
+    pts = torch.as_tensor(np.asarray(keypoints), dtype=torch.float32, device=device)
+    return l2_normalize(sample_feature_map(fmap, pts[None], cnn.stride)[0])
+
+
+@torch.no_grad()
+def describe_with_cnn(
+    cnn: VanillaCNN, image: np.ndarray, keypoints: np.ndarray, dtype: torch.dtype = torch.float32
+) -> np.ndarray:
+    """:func:`cnn_descriptors` as float32 numpy, for inference; empty input -> (0, C)."""
+    if len(keypoints) == 0:
+        return np.zeros((0, cnn.out_channels), np.float32)
+    return cnn_descriptors(cnn, image, keypoints, dtype).cpu().numpy().astype(np.float32)
+
+
+def build_model(settings: ModelSettings) -> GIFTModel | VCNNModel:
+    """A fresh (randomly initialised) model with the given architecture."""
+    return GIFTModel(settings) if settings.kind == "gift" else VCNNModel(settings)

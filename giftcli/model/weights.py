@@ -1,0 +1,144 @@
+"""The weights manifest: model name -> file, sha256 and architecture; strict local loading.
+
+``weights/manifest.json`` maps each shipped model name to::
+
+    {"file": "gift.pt", "sha256": "<hex>", "settings": {...ModelSettings...},
+     "trained": {...provenance of the training run...}}
+
+Weights are only ever read from disk, with ``torch.load(weights_only=True)`` and a
+strict ``load_state_dict``: a missing file, a checksum mismatch or a key mismatch is
+an error naming the path, never a silently random model.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+from pathlib import Path
+
+import torch
+
+from ..runtime.atomic import atomic_write_bytes, atomic_write_text
+from ..runtime.errors import GiftError
+from .descriptor_models import GIFTModel, ModelSettings, VCNNModel, build_model
+from .group_sampling import GIFT_GRID, GIFT_R_GRID
+from .group_windows import GroupWindow
+
+ARCHITECTURES: dict[str, ModelSettings] = {
+    "gift": ModelSettings("gift", (16, 32, 32, 32), (1,), GIFT_GRID),
+    "gift-r": ModelSettings("gift", (16, 32, 32, 32), (1,), GIFT_R_GRID),
+    "vcnn": ModelSettings("vcnn", (32, 64, 128, 128), (0, 1, 2)),
+    "gift-dw": ModelSettings(
+        "gift", (16, 32, 32, 32), (1,), GIFT_GRID, window=GroupWindow("detector", interpolate=True)
+    ),
+}
+"""The architecture of each learned descriptor name."""
+
+WEIGHTS_ENV = "GIFT_WEIGHTS_DIR"
+
+
+class WeightsError(GiftError, RuntimeError):
+    """Weights that are missing, corrupt or do not fit their architecture."""
+
+
+def weights_dir() -> Path:
+    """Where the manifest lives: $GIFT_WEIGHTS_DIR, the installed copy, or the checkout."""
+    if os.environ.get(WEIGHTS_ENV):
+        return Path(os.environ[WEIGHTS_ENV])
+    packaged = Path(__file__).parents[1] / "weights"
+    return packaged if packaged.is_dir() else Path(__file__).parents[2] / "weights"
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_manifest(directory: Path | None = None) -> dict:
+    path = (directory or weights_dir()) / "manifest.json"
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise WeightsError(f"{path}: not valid JSON ({e})") from e
+
+
+def _train_hint(name: str) -> str:
+    return (
+        f"train one with `gift train IMAGE_DIR -o weights/{name}.pt --model {name}` "
+        "(see docs/model.md), or point $GIFT_WEIGHTS_DIR at a folder that has it"
+    )
+
+
+def load_model(
+    name: str, device: torch.device | str = "cpu", directory: Path | None = None
+) -> tuple[GIFTModel | VCNNModel, str]:
+    """Load a shipped model by name.
+
+    Returns:
+        ``(model, sha256)``, the model in eval mode on ``device``.
+
+    Raises:
+        WeightsError: unknown name, missing file, sha256 or state-dict mismatch.
+    """
+    directory = directory or weights_dir()
+    if name not in ARCHITECTURES:
+        raise WeightsError(f"unknown model {name!r}; choose from {sorted(ARCHITECTURES)}")
+    entry = read_manifest(directory).get(name)
+    if entry is None:
+        raise WeightsError(
+            f"no weights for {name!r} in {directory / 'manifest.json'}; {_train_hint(name)}"
+        )
+    path = directory / entry["file"]
+    if not path.is_file():
+        raise WeightsError(f"weights file {path} for {name!r} is missing; {_train_hint(name)}")
+    digest = sha256_file(path)
+    if digest != entry["sha256"]:
+        raise WeightsError(
+            f"{path}: sha256 {digest} does not match the manifest's {entry['sha256']}"
+        )
+    settings = ModelSettings.from_dict(entry["settings"])
+    model = build_model(settings)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        model.load_state_dict(state, strict=True)
+    except Exception as e:  # noqa: BLE001 - any failure here means the file is unusable
+        raise WeightsError(f"{path}: cannot load weights for {name!r}: {e}") from e
+    return model.to(device).eval(), digest
+
+
+def save_torch_atomic(path: Path, obj: dict) -> None:
+    """``torch.save`` that leaves either the old file or the complete new one at ``path``."""
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def register_weights(
+    name: str, model: GIFTModel | VCNNModel, path: Path, provenance: dict | None = None
+) -> str:
+    """Save ``model``'s state dict to ``path`` and record it in the manifest beside it.
+
+    Returns:
+        The sha256 of the written file.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_torch_atomic(path, model.state_dict())
+    digest = sha256_file(path)
+    manifest = read_manifest(path.parent)
+    manifest[name] = {
+        "file": path.name,
+        "sha256": digest,
+        "settings": model.settings.to_dict(),
+        "trained": provenance or {},
+    }
+    manifest_text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
+    atomic_write_text(path.parent / "manifest.json", manifest_text)
+    return digest
