@@ -18,26 +18,14 @@ import shutil
 import sys
 from pathlib import Path
 
+import giftcli
 from giftcli.evaluation.ground_truth import load_ground_truth
-from giftcli.evaluation.pictures import draw_matches, write_png
-from giftcli.evaluation.pose_eval import TABLE_ROWS, Extractor, evaluate_dataset, format_table
-from giftcli.features.descriptors import make_descriptor
-from giftcli.features.detectors import make_detector
-from giftcli.io.colmap.database import import_colmap
-from giftcli.io.hdf5 import read_features
-from giftcli.io.images import read_image
-from giftcli.matching.match_pairs import (
-    H5FeatureSource,
-    H5MatchSink,
-    match_pairs,
-    match_provenance,
-    read_pair_matches,
-    validate_match_input,
-)
-from giftcli.matching.mutual_nn import MatchConfig
-from giftcli.matching.pairs import pairs_exhaustive, write_pairs
+from giftcli.evaluation.pictures import draw_matches
+from giftcli.evaluation.pose_metrics import TABLE_ROWS, format_table
+from giftcli.io.hdf5 import read_pair_matches
+from giftcli.io.images import write_png
 from giftcli.model.weights import WeightsError
-from giftcli.sfm.reconstruction import ReconstructionError, reconstruct
+from giftcli.sfm.reconstruction import ReconstructionError
 from giftcli.sfm.relative_pose import estimate_relative_pose
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -65,40 +53,28 @@ def run_descriptor(name: str, out: Path, weights: Path | None) -> dict:
     """The pipeline for one descriptor; returns its pose summary plus model numbers."""
     image_dir, cameras = load_ground_truth(SCENE)
     out.mkdir(parents=True)
-    extractor = Extractor(
-        make_detector("dog", max_keypoints=MAX_KEYPOINTS), make_descriptor(name, "cpu", weights)
-    )
-    names = sorted(cameras)
-    (out / "images.txt").write_text("".join(f"{n}\n" for n in names))
-    features = out / "features.h5"
-    extractor.run(image_dir, features, out / "images.txt", progress=False)
-
-    pairs = pairs_exhaustive(names)
-    write_pairs(out / "pairs.txt", pairs)
-    source = H5FeatureSource(features)
-    validate_match_input(source, pairs, str(out / "pairs.txt"), name)
-    matches = out / "matches.h5"
-    config = MatchConfig()
-    match_pairs(source, pairs, [H5MatchSink(matches, match_provenance(source.attrs, config))])
+    settings = giftcli.ExtractSettings(name, max_keypoints=MAX_KEYPOINTS)
+    features = giftcli.extract(image_dir, out / "features.h5", settings, weights=weights).output
+    giftcli.make_pairs(features, out / "pairs.txt")
+    matches = giftcli.match(
+        features, out / "matches.h5", pairs=out / "pairs.txt", descriptor=name
+    ).output
 
     write_intrinsics(out / "intrinsics.txt", cameras)
-    database = out / "database.db"
-    imported = import_colmap(
-        features, matches, database, image_dir, intrinsics=out / "intrinsics.txt"
+    imported = giftcli.import_colmap(
+        features, matches, out / "database.db", image_dir, intrinsics=out / "intrinsics.txt"
     )
     try:
-        model = reconstruct(database, image_dir, out / "model", num_threads=2)
+        model = giftcli.reconstruct(imported.database, image_dir, out / "model", num_threads=2)
         registered, points = f"{model.num_registered}/{model.num_images}", model.num_points3D
     except ReconstructionError as e:
         logging.getLogger("giftcli").warning("%s: %s", name, e)
-        registered, points = f"0/{len(names)}", 0
+        registered, points = f"0/{len(cameras)}", 0
 
-    _, summaries = evaluate_dataset(
-        SCENE, out / "pose", None, config, features=features, matches=matches
-    )
+    poses = giftcli.evaluate_poses(SCENE, out / "pose", features=features, matches=matches)
     draw_pair(features, matches, cameras, image_dir, out.parent / f"matches-{name}.png")
     return {
-        **summaries[SCENE.name],
+        **poses.summaries[SCENE.name],
         "verified_pairs": imported.num_verified_pairs,
         "registered": registered,
         "points": points,
@@ -108,12 +84,18 @@ def run_descriptor(name: str, out: Path, weights: Path | None) -> dict:
 def draw_pair(features: Path, matches: Path, cameras: dict, image_dir: Path, path: Path) -> None:
     """Match picture of :data:`PICTURE_PAIR`, inliers of the essential-matrix estimate green."""
     n0, n1 = PICTURE_PAIR
-    k0, k1 = read_features(features, n0).keypoints, read_features(features, n1).keypoints
+    k0 = giftcli.read_features(features, n0).keypoints
+    k1 = giftcli.read_features(features, n1).keypoints
     idx, _ = read_pair_matches(matches, n0, n1, (len(k0), len(k1)))
     p0, p1 = k0[idx[:, 0]], k1[idx[:, 1]]
     pose = estimate_relative_pose(p0, p1, cameras[n0].to_pycolmap(), cameras[n1].to_pycolmap())
     picture = draw_matches(
-        read_image(image_dir / n0), read_image(image_dir / n1), p0, p1, pose.inlier_mask, 300
+        giftcli.read_image(image_dir / n0),
+        giftcli.read_image(image_dir / n1),
+        p0,
+        p1,
+        pose.inlier_mask,
+        300,
     )
     write_png(path, picture)
 

@@ -1,6 +1,6 @@
 """Learning curves of training runs: loss (smoothed) and validation PCK@5 per stage.
 
-Usage: python benchmarks/plot_training.py runs/gift runs/vcnn -o docs/images/training.png
+Usage: python benchmarks/plot_training.py runs/gift runs/vcnn -o docs/img/training.png
 """
 
 from __future__ import annotations

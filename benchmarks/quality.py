@@ -26,15 +26,17 @@ import click
 from posed_scenes import build_scenes
 
 from giftcli import __version__
-from giftcli.cli.common import fail, load_descriptors, setup_logging
+from giftcli.cli.policy import fail, setup_logging
 from giftcli.data.homography_pairs import load_pairs, write_synthetic_set
 from giftcli.data.synthetic_views import SPLITS, SYNTHETIC_SIZE, crop_to_size
 from giftcli.evaluation.pck import evaluate_pck
-from giftcli.evaluation.pose_eval import Extractor, evaluate_dataset, format_table
+from giftcli.evaluation.pose_eval import PoseEvalConfig, evaluate_poses
+from giftcli.evaluation.pose_metrics import format_table
 from giftcli.evaluation.sweeps import sweep_pck, write_sweep
+from giftcli.features.descriptors import load_descriptors
 from giftcli.features.detectors import DoGDetector
+from giftcli.features.presets import ExtractSettings
 from giftcli.io.images import ImageError, list_images, read_image
-from giftcli.matching.mutual_nn import MatchConfig
 from giftcli.runtime.atomic import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,17 +51,25 @@ SCENE_ROWS = (
 )
 
 
-def evaluate_scenes(data: Path, results: Path, descriptors: list) -> dict[str, dict]:
+def evaluate_scenes(
+    data: Path, results: Path, descriptors: list, weights: Path | None, device: str
+) -> dict[str, dict]:
     """Pose errors of every descriptor on the zoom and rolled scenes: {scene: {name: summary}}."""
     tables: dict[str, dict] = {}
     for scene, path in build_scenes(data, results / "scenes").items():
         for descriptor in descriptors:
-            extractor = Extractor(DoGDetector(max_keypoints=MAX_KEYPOINTS), descriptor)
-            work = results / "scenes" / f"{scene}-eval" / descriptor.name
-            _, summaries = evaluate_dataset(
-                path, work, extractor, MatchConfig(), "consecutive", overwrite=True
+            config = PoseEvalConfig(
+                pairs="consecutive",
+                extraction=ExtractSettings(
+                    descriptor.name, max_keypoints=MAX_KEYPOINTS, resize_max=0
+                ),
+                weights=weights,
+                device=device,
+                precision=descriptor.precision,
             )
-            tables.setdefault(scene, {})[descriptor.name] = summaries[path.name]
+            work = results / "scenes" / f"{scene}-eval" / descriptor.name
+            report = evaluate_poses(path, work, config, overwrite=True)
+            tables.setdefault(scene, {})[descriptor.name] = report.summaries[path.name]
     return tables
 
 
@@ -169,7 +179,7 @@ def main(
         click.echo(table)
         click.echo("precision: " + ", ".join(f"{d.name} {d.precision}" for d in descriptors))
         if not no_scenes:
-            scenes = evaluate_scenes(data, results, descriptors)
+            scenes = evaluate_scenes(data, results, descriptors, weights, device)
             atomic_write_text(results / "scenes.json", json.dumps(scenes, indent=2) + "\n")
             for scene, columns in scenes.items():
                 click.echo(f"\n## Posed scene {scene}: 7 consecutive pairs, DoG {MAX_KEYPOINTS}\n")

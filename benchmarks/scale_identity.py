@@ -23,8 +23,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from giftcli.cli.common import load_descriptors
 from giftcli.data.synthetic_views import crop_to_size
+from giftcli.features.descriptors import load_descriptors
 from giftcli.features.detectors import DoGDetector
 from giftcli.io.images import list_images, read_image
 

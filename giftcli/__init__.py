@@ -1,3 +1,64 @@
-"""gift: GIFT local features (group-invariant descriptors) for matching and SfM."""
+"""gift: GIFT local features (group-invariant descriptors) for matching and SfM.
+
+The functions a script uses, each the step of one ``gift`` command and each returning
+what it wrote (docs/usage.md, "Using the Python API")::
+
+    extract        a folder of images -> features file and/or COLMAP database
+    make_pairs     images or a features file -> pairs file
+    match          features + pairs -> matches file and/or COLMAP database
+    import_colmap  features + matches -> COLMAP database with verified pairs
+    reconstruct    COLMAP database -> model folder
+    evaluate_poses posed images (+ features, matches) -> pose errors, CSV and JSON
+    load_descriptor, make_detector: describe an image's keypoints yourself
+
+``PRESETS`` names the common extraction settings (``PRESETS["gift-dog-4k"]`` is
+``gift extract``'s default). Importing gift sets its CPU runtime defaults
+(:mod:`giftcli.runtime.cpu_defaults`) where the environment does not, before torch loads.
+"""
 
 __version__ = "0.1.0"
+
+from .runtime.cpu_defaults import apply_cpu_runtime_defaults
+
+apply_cpu_runtime_defaults()
+
+from .evaluation.pose_eval import PoseEvalConfig, PoseEvalReport, evaluate_poses
+from .features.descriptors import DESCRIPTORS, load_descriptor
+from .features.detectors import DETECTORS, make_detector
+from .features.extraction import ExtractReport, extract
+from .features.presets import PRESETS, ExtractSettings
+from .io.colmap.importer import ImportReport, import_colmap
+from .io.hdf5 import read_features, read_matches
+from .io.images import read_image
+from .matching.match_pairs import MatchReport, match
+from .matching.mutual_nn import MatchConfig
+from .matching.pairs import make_pairs
+from .sfm.reconstruction import ReconstructionReport, reconstruct
+from .types import Features, Keypoints
+
+__all__ = [
+    "DESCRIPTORS",
+    "DETECTORS",
+    "PRESETS",
+    "ExtractReport",
+    "ExtractSettings",
+    "Features",
+    "ImportReport",
+    "Keypoints",
+    "MatchConfig",
+    "MatchReport",
+    "PoseEvalConfig",
+    "PoseEvalReport",
+    "ReconstructionReport",
+    "evaluate_poses",
+    "extract",
+    "import_colmap",
+    "load_descriptor",
+    "make_detector",
+    "make_pairs",
+    "match",
+    "read_features",
+    "read_image",
+    "read_matches",
+    "reconstruct",
+]

@@ -215,27 +215,11 @@ def posed_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def sift_features_and_matches(image_dir: Path, out: Path, max_keypoints: int):
     """``(features.h5, matches.h5)`` in ``out``: DoG+SIFT features of ``image_dir`` and
     exhaustive mutual-NN matches, through the pipeline's own steps."""
-    from giftcli.features.descriptors import make_descriptor
-    from giftcli.features.detectors import make_detector
-    from giftcli.features.extraction import H5FeatureSink, extract_features, provenance
-    from giftcli.matching.match_pairs import (
-        H5FeatureSource,
-        H5MatchSink,
-        match_pairs,
-        match_provenance,
-    )
-    from giftcli.matching.mutual_nn import MatchConfig
-    from giftcli.matching.pairs import pairs_exhaustive
+    from giftcli import ExtractSettings, extract, match
 
-    detector = make_detector("dog", max_keypoints=max_keypoints)
-    descriptor = make_descriptor("sift")
-    features, matches = out / "features.h5", out / "matches.h5"
-    sink = H5FeatureSink(features, provenance(detector, descriptor, None))
-    extract_features(image_dir, sink, detector, descriptor)
-    source = H5FeatureSource(features)
-    sink = H5MatchSink(matches, match_provenance(source.attrs, MatchConfig()))
-    match_pairs(source, pairs_exhaustive(source.names()), [sink])
-    return features, matches
+    settings = ExtractSettings("sift", max_keypoints=max_keypoints, resize_max=0)
+    features = extract(image_dir, out / "features.h5", settings).output
+    return features, match(features, out / "matches.h5").output
 
 
 @pytest.fixture(scope="session")

@@ -65,7 +65,12 @@ def test_pck_prints_the_table_and_writes_json(synthetic_set: Path, tmp_path: Pat
     assert "| illum | 2 |" in result.output and "| er | 2 |" in result.output
     data = json.loads(out.read_text())
     assert set(data["summary"]["sift"]) == {"illum", "er", "all"}
-    assert data["config"]["detector"] == {"name": "dog", "max_keypoints": 1024}
+    assert data["config"]["detector"] == {
+        "name": "dog",
+        "max_keypoints": 1024,
+        "contrast_threshold": 0.01,
+        "one_per_location": False,
+    }
     assert len(data["pairs"]) == 4
 
 
@@ -112,7 +117,7 @@ def test_dense_mode_uses_grid_keypoints(tmp_path: Path) -> None:
                  "--grid-step", "16", "--json", out, "-q")  # fmt: skip
     assert result.exit_code == 0, result.output
     data = json.loads(out.read_text())
-    assert data["config"]["detector"] == {"name": "grid", "grid_step": 16}
+    assert data["config"]["detector"] == {"name": "grid", "grid_step": 16, "grid_size": 16.0}
     record = data["pairs"][0]
     assert record["num_keypoints"] == [10 * 7, 10 * 7]  # every 16 px in 160x120
     assert record["pck"]["pck@5"] == 1.0

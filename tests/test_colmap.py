@@ -12,21 +12,18 @@ import pytest
 from conftest import database_tables, has_only_colmap3_tables
 
 from giftcli.evaluation.ground_truth import read_colmap_model
-from giftcli.features.descriptors import make_descriptor
+from giftcli.features.descriptors import load_descriptor
 from giftcli.features.detectors import make_detector
 from giftcli.features.extraction import extract_features, provenance
-from giftcli.io.colmap.database import (
-    ColmapError,
-    ColmapFeatureSink,
-    ColmapFeatureSource,
-    ColmapMatchSink,
-    import_colmap,
-    read_intrinsics,
-)
-from giftcli.io.colmap.schema import read_schema, schema_kept
-from giftcli.io.hdf5 import OutputMismatchError, read_features, read_matches
+from giftcli.io.colmap.cameras import read_intrinsics
+from giftcli.io.colmap.importer import import_colmap
+from giftcli.io.colmap.schema import ColmapError, read_schema, schema_kept
+from giftcli.io.colmap.sinks import ColmapFeatureSink, ColmapMatchSink
+from giftcli.io.colmap.source import ColmapFeatureSource
+from giftcli.io.hdf5 import MatchInputError, read_features, read_matches
 from giftcli.io.images import read_image
-from giftcli.matching.match_pairs import MatchInputError, match_pairs
+from giftcli.io.staged_h5 import OutputMismatchError
+from giftcli.matching.match_pairs import match_pairs
 from giftcli.matching.pairs import pairs_exhaustive
 
 CALIBRATED = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
@@ -169,7 +166,7 @@ def test_extract_into_a_database_stores_readable_descriptors(
 ):
     images = posed_scene / "images"
     detector = make_detector("dog", max_keypoints=300)
-    sift = make_descriptor("sift")
+    sift = load_descriptor("sift")
     database = tmp_path / "sift.db"
     extract_in_schema(database, images, sift, schema)
     assert read_schema(database).schema == schema
@@ -192,7 +189,7 @@ def test_extract_into_a_database_stores_readable_descriptors(
 
     source.close()
 
-    gift = make_descriptor("gift", "cpu", random_weights_dir)
+    gift = load_descriptor("gift", "cpu", random_weights_dir)
     database = tmp_path / "gift.db"
     report = extract_in_schema(database, images, gift, schema)
     assert len(report.done) == 5
@@ -216,7 +213,7 @@ def test_extract_into_a_database_stores_readable_descriptors(
 
 def test_match_a_database_in_place(posed_scene, tmp_path):
     images = posed_scene / "images"
-    detector, sift = make_detector("dog", max_keypoints=300), make_descriptor("sift")
+    detector, sift = make_detector("dog", max_keypoints=300), load_descriptor("sift")
     database = tmp_path / "db.db"
     extract_into(
         ColmapFeatureSink(database, images, provenance(detector, sift, None)), images, sift
@@ -241,7 +238,7 @@ def test_match_a_database_in_place(posed_scene, tmp_path):
 
 def test_overwrite_replaces_the_database_only_when_done(posed_scene, tmp_path):
     images = posed_scene / "images"
-    detector, sift = make_detector("dog", max_keypoints=100), make_descriptor("sift")
+    detector, sift = make_detector("dog", max_keypoints=100), load_descriptor("sift")
     database = tmp_path / "db.db"
     extract_into(
         ColmapFeatureSink(database, images, provenance(detector, sift, None)), images, sift

@@ -27,15 +27,17 @@ from conftest import (
 
 from giftcli.cli import cli
 from giftcli.evaluation.ground_truth import read_colmap_model
-from giftcli.io.colmap.database import ColmapError, ColmapFeatureSource, import_colmap
+from giftcli.io.colmap.importer import import_colmap
 from giftcli.io.colmap.schema import (
     SCHEMA3_USER_VERSION,
+    ColmapError,
     read_schema,
     resolve_schema,
     rewrite_as_schema3,
     schema_kept,
 )
-from giftcli.matching.match_pairs import H5FeatureSource
+from giftcli.io.colmap.source import ColmapFeatureSource
+from giftcli.io.hdf5 import H5FeatureSource
 from giftcli.sfm.reconstruction import reconstruct
 
 DEMO_SCENE = Path(__file__).resolve().parents[1] / "benchmarks" / "demo_scene"

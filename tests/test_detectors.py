@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from conftest import blob_image
 
-from giftcli.features.detectors import DoGDetector, GridDetector, Keypoints, make_detector
+from giftcli.features.detectors import DoGDetector, GridDetector, make_detector
+from giftcli.types import Keypoints
 
 DOG_TOL_PX = 0.1
 """Blob centre error; measured <= 0.03 px (0.25 px without ``enable_precise_upscale``)."""
@@ -69,12 +70,41 @@ def test_keypoints_cv_round_trip(texture):
         np.testing.assert_array_equal(a, b)
 
 
-def test_make_detector():
-    dog = make_detector("dog", max_keypoints=100)
-    assert isinstance(dog, DoGDetector) and dog.config() == {"name": "dog", "max_keypoints": 100}
-    grid = make_detector("grid", grid_step=4)
-    assert isinstance(grid, GridDetector) and grid.config() == {"name": "grid", "grid_step": 4}
+def test_make_detector_builds_from_the_registry_with_every_setting_in_its_config():
+    dog = make_detector("dog", max_keypoints=100, grid_step=4)  # grid_step: not DoG's
+    assert isinstance(dog, DoGDetector)
+    assert dog.config() == {
+        "name": "dog",
+        "max_keypoints": 100,
+        "contrast_threshold": 0.01,
+        "one_per_location": False,
+    }
+    grid = make_detector("grid", grid_step=4, max_keypoints=100)
+    assert isinstance(grid, GridDetector)
+    assert grid.config() == {"name": "grid", "grid_step": 4, "grid_size": 16.0}
+    # a changed contrast threshold or grid size is a changed setting (provenance)
+    assert make_detector("dog", contrast_threshold=0.04).config() != DoGDetector().config()
+    assert make_detector("grid", grid_size=8.0).config() != GridDetector().config()
+    assert (
+        make_detector("grid", grid_size=8.0).detect(np.zeros((32, 32, 3), np.uint8)).sizes[0] == 8
+    )
     with pytest.raises(ValueError, match=r"unknown detector 'harris'.*\['dog', 'grid'\]"):
         make_detector("harris")
     with pytest.raises(ValueError, match="grid step"):
         GridDetector(step=0)
+
+
+def test_dog_one_keypoint_per_location_for_orientation_free_descriptors(texture):
+    """OpenCV's DoG repeats a keypoint for each dominant orientation at the same spot;
+    ``one_per_location`` keeps the strongest copy, before the keypoint budget."""
+    every = DoGDetector(max_keypoints=0).detect(texture)
+    _, counts = np.unique(every.xy, axis=0, return_counts=True)
+    assert (counts > 1).sum() > 0  # the texture has spots with several orientations
+    unique = DoGDetector(max_keypoints=0, one_per_location=True).detect(texture)
+    assert len(unique) == len(counts)
+    assert len(np.unique(unique.xy, axis=0)) == len(unique)
+    np.testing.assert_array_equal(unique.scores, np.sort(unique.scores)[::-1])
+    budget = len(counts) // 2
+    capped = DoGDetector(max_keypoints=budget, one_per_location=True).detect(texture)
+    assert len(capped) == budget and len(np.unique(capped.xy, axis=0)) == budget
+    np.testing.assert_array_equal(capped.xy, unique.xy[:budget])

@@ -3,6 +3,7 @@ faults: test_faults.py)."""
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -14,10 +15,12 @@ import pytest
 from click.testing import CliRunner
 from conftest import blob_image, make_texture, write_bad_images, write_image
 
-from giftcli import __version__, images
+from giftcli import __version__
 from giftcli.cli import cli
-from giftcli.io.hdf5 import list_h5_names, read_attrs, read_features
+from giftcli.io import images
+from giftcli.io.hdf5 import read_features
 from giftcli.io.images import list_images, read_image
+from giftcli.io.staged_h5 import list_h5_names, read_attrs
 from giftcli.model.precision import DTYPES, resolve_precision
 from giftcli.model.weights import WEIGHTS_ENV, load_model, read_manifest
 
@@ -192,3 +195,42 @@ def test_python_m_giftcli_help():
         [*GIFT, "extract", "--help"], capture_output=True, text=True, timeout=120
     )
     assert result.returncode == 0 and "--resize-max" in result.stdout
+
+
+def test_orientation_free_descriptors_get_one_keypoint_per_location(weights_env, tmp_path):
+    """DoG's copies of a keypoint (one per orientation) would have identical gift
+    descriptors: gift keeps one per position, within --max-keypoints; SIFT keeps them."""
+    from giftcli import ExtractSettings, extract
+
+    root = tmp_path / "images"
+    write_image(root / "t.png", make_texture(240, 320, seed=4))
+    budget = 300
+    found = {}
+    for name in ("gift", "sift"):
+        out = tmp_path / f"{name}.h5"
+        extract(root, out, ExtractSettings(name, max_keypoints=budget, resize_max=0))
+        xy = read_features(out, "t.png").keypoints
+        found[name] = (len(xy), len(np.unique(xy, axis=0)))
+        config = json.loads(read_attrs(out)["detector_config"])
+        assert config["one_per_location"] == (name == "gift")
+    assert found["gift"] == (budget, budget)
+    assert found["sift"][0] == budget and found["sift"][1] < budget
+
+
+def test_changed_detector_settings_are_a_settings_mismatch(tmp_path):
+    """The contrast threshold and grid size are part of the detector's provenance."""
+    from giftcli.features.descriptors import load_descriptor
+    from giftcli.features.detectors import DoGDetector, GridDetector
+    from giftcli.features.extraction import provenance
+    from giftcli.io.hdf5 import H5FeatureSink
+    from giftcli.io.staged_h5 import OutputMismatchError
+
+    sift = load_descriptor("sift")
+    for made, other in (
+        (DoGDetector(), DoGDetector(contrast_threshold=0.04)),
+        (GridDetector(), GridDetector(size=8.0)),
+    ):
+        out = tmp_path / f"{made.name}.h5"
+        H5FeatureSink(out, provenance(made, sift, 640)).close()
+        with pytest.raises(OutputMismatchError, match="detector_config"):
+            H5FeatureSink(out, provenance(other, sift, 640))

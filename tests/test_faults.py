@@ -22,13 +22,14 @@ from click.testing import CliRunner
 from conftest import make_texture, write_image
 
 from giftcli.cli import cli
-from giftcli.features.descriptors import SIFTDescriptor, make_descriptor
+from giftcli.features.descriptors import SIFTDescriptor, load_descriptor
 from giftcli.features.detectors import make_detector
-from giftcli.features.extraction import H5FeatureSink, describe_cost, extract_features, provenance
-from giftcli.io import hdf5
-from giftcli.io.colmap import database as colmap_db
-from giftcli.io.hdf5 import list_h5_names, read_attrs, read_features
+from giftcli.features.extraction import describe_cost, extract_features, provenance
+from giftcli.io import staged_h5
+from giftcli.io.colmap import sinks as colmap_sinks
+from giftcli.io.hdf5 import H5FeatureSink, read_features
 from giftcli.io.images import ImageError, list_images, read_image, resized_size
+from giftcli.io.staged_h5 import list_h5_names, read_attrs
 from giftcli.matching import match_pairs as match_features
 from giftcli.runtime.memory_guard import GB, DescribeCost, MemoryBudgetError, available_bytes
 from giftcli.runtime.output_lock import OutputBusyError, OutputLock
@@ -96,7 +97,7 @@ def dead_pid() -> int:
 def sift_features(path: Path, image_dir: Path, max_keypoints: int = 40) -> Path:
     detector, descriptor = (
         make_detector("dog", max_keypoints=max_keypoints),
-        make_descriptor("sift"),
+        load_descriptor("sift"),
     )
     sink = H5FeatureSink(path, provenance(detector, descriptor, 640))
     extract_features(image_dir, sink, detector, descriptor, 640)
@@ -217,7 +218,7 @@ def test_killed_run_leaves_valid_output_and_resumes(weights_env, tmp_path, exist
             np.testing.assert_array_equal(read_features(out, name).descriptors, desc)
     elif out.exists():
         for name in list_h5_names(out):
-            assert read_features(out, name).image_size.tolist() == [96, 64]
+            assert read_features(out, name).image_size == (96, 64)
     rerun = subprocess.run(args, env=weights_env, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr
     assert list_h5_names(out) == [f"{i:02d}.png" for i in range(24)]
@@ -289,8 +290,8 @@ def test_a_failed_match_does_not_verify_and_a_rerun_does(tmp_path, posed_scene, 
     args = ("--descriptor", "sift", "--max-keypoints", "300", "-q")
     assert gift("extract", posed_scene / "images", "--colmap-db", db, *args).exit_code == 0
     verified, match, calls = [], match_features.mutual_nn_match, []
-    real_verify = colmap_db.verify_database
-    monkeypatch.setattr(colmap_db, "verify_database", lambda *a: verified.append(a))
+    real_verify = colmap_sinks.verify_database
+    monkeypatch.setattr(colmap_sinks, "verify_database", lambda *a: verified.append(a))
 
     def faulty(*args, **kwargs):
         calls.append(1)
@@ -305,7 +306,7 @@ def test_a_failed_match_does_not_verify_and_a_rerun_does(tmp_path, posed_scene, 
     with pycolmap.Database.open(str(db)) as database:
         assert database.num_matched_image_pairs() == 2
     monkeypatch.setattr(match_features, "mutual_nn_match", match)
-    monkeypatch.setattr(colmap_db, "verify_database", real_verify)
+    monkeypatch.setattr(colmap_sinks, "verify_database", real_verify)
     result = gift("match", "--colmap-db", db)
     assert result.exit_code == 0 and "skipped 2 already done" in result.stderr
     with pycolmap.Database.open(str(db)) as database:
@@ -324,7 +325,7 @@ def test_a_full_disk_fails_in_one_line_and_keeps_what_was_done(tmp_path, monkeyp
             raise OSError(errno.ENOSPC, "No space left on device", str(file.name))
         savez(file, **arrays)
 
-    monkeypatch.setattr(hdf5.np, "savez", full)
+    monkeypatch.setattr(staged_h5.np, "savez", full)
     line = error_line(gift("extract", root, "-o", out, *SIFT))
     where = re.escape(f"{out}.staging/")
     assert re.fullmatch(rf"Error: {where}\w+\.npz\.tmp: No space left on device", line), line
@@ -529,7 +530,7 @@ def test_an_image_out_of_gpu_memory_fails_alone(tmp_path, monkeypatch):
 
 
 def test_memory_estimates_and_what_is_available(tmp_path):
-    cost = describe_cost(make_detector("grid", grid_step=4), make_descriptor("sift"))
+    cost = describe_cost(make_detector("grid", grid_step=4), load_descriptor("sift"))
     assert cost.keypoints_per_megapixel == 62500
     assert cost.estimate(2000, 1000) == pytest.approx(0.1e9 + 0.5e9 + 2000 * 125000)
     side = cost.fitting_side(6000, 4000, int(2 * GB))

@@ -8,10 +8,11 @@ import torch
 from conftest import make_texture
 from test_invariance import rotate_clockwise
 
-from giftcli.features.descriptors import make_descriptor
-from giftcli.features.detectors import DoGDetector, Keypoints
+from giftcli.features.descriptors import load_descriptor
+from giftcli.features.detectors import DoGDetector
 from giftcli.model.group_sampling import GIFT_GRID, GIFT_R_GRID
 from giftcli.model.group_windows import GroupWindow, select_windows, usable_depth, window_starts
+from giftcli.types import Keypoints
 
 DETECTOR = GroupWindow("detector", depth=8, reference_size=3.0)
 
@@ -97,7 +98,7 @@ def test_detector_windows_follow_a_half_turn(random_weights_dir, rotated_pair):
     kp1 = detector.detect(rotated)
     scores = {}
     for name in ("gift", "gift-dw"):
-        desc = make_descriptor(name, "cpu", random_weights_dir, precision="fp32")
+        desc = load_descriptor(name, "cpu", random_weights_dir, precision="fp32")
         d0, d1 = desc.describe(image, kp0), desc.describe(rotated, kp1)
         scores[name] = _matched(d0, d1, kp0, kp1, image, 2)
     # measured: gift-dw 0.935, gift 0.02 (seeded random weights, 400 DoG keypoints)

@@ -11,17 +11,19 @@ import h5py
 import numpy as np
 import pytest
 
-from giftcli.io.hdf5 import OutputMismatchError, StagedH5Writer, features_datasets, read_matches
-from giftcli.matching.match_pairs import (
+from giftcli.io.hdf5 import (
     H5FeatureSource,
     H5MatchSink,
     MatchInputError,
-    match_pairs,
-    match_provenance,
+    features_datasets,
     read_match_pairs,
-    validate_match_input,
+    read_matches,
 )
+from giftcli.io.match_input import validate_match_input
+from giftcli.io.staged_h5 import OutputMismatchError, StagedH5Writer
+from giftcli.matching.match_pairs import match_pairs, match_provenance
 from giftcli.matching.mutual_nn import MatchConfig, mutual_nn_match
+from giftcli.types import Features
 
 
 def unit(x: np.ndarray) -> np.ndarray:
@@ -143,7 +145,7 @@ def write_features(path, descs: dict[str, np.ndarray], descriptor="sift"):
     rng = np.random.default_rng(5)
     for name, d in descs.items():
         kp = rng.uniform(0, 100, (len(d), 2))
-        writer.put(name, features_datasets(kp, d, np.ones(len(d)), (100, 100)))
+        writer.put(name, features_datasets(Features(kp, d, np.ones(len(d)), (100, 100))))
     writer.close()
 
 

@@ -6,8 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from giftcli.io.hdf5 import StagedH5Writer, features_datasets
+from giftcli.io.hdf5 import features_datasets
 from giftcli.io.images import ImageError
+from giftcli.io.staged_h5 import StagedH5Writer
 from giftcli.matching.pairs import (
     PairsError,
     pairs_exhaustive,
@@ -16,6 +17,7 @@ from giftcli.matching.pairs import (
     read_pairs,
     write_pairs,
 )
+from giftcli.types import Features
 
 NAMES = ["a.png", "b.png", "c.png", "d.png", "e.png"]
 
@@ -88,7 +90,9 @@ def test_image_names_from_folder_features_file_and_list(tmp_path):
     features = tmp_path / "features.h5"
     writer = StagedH5Writer(features, {"descriptor": "sift"})
     for name in ("sub/c.png", "a.png"):
-        writer.put(name, features_datasets(np.zeros((1, 2)), np.zeros((1, 4)), [1.0], (8, 8)))
+        writer.put(
+            name, features_datasets(Features(np.zeros((1, 2)), np.zeros((1, 4)), [1.0], (8, 8)))
+        )
     writer.close()
     assert read_image_names(features) == ["a.png", "sub/c.png"]  # nested name kept whole
 

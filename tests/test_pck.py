@@ -10,10 +10,11 @@ import pytest
 from conftest import make_texture, write_image
 
 from giftcli.data.homography_pairs import HomographyPair
-from giftcli.evaluation import pck as pck_module
-from giftcli.evaluation.pck import DescribedImage, evaluate_pck, nearest_neighbours, score_pair
-from giftcli.features.descriptors import make_descriptor
-from giftcli.features.detectors import DoGDetector, Keypoints
+from giftcli.evaluation.pck import evaluate_pck, score_pair
+from giftcli.features.descriptors import load_descriptor
+from giftcli.features.detectors import DoGDetector
+from giftcli.matching.mutual_nn import nearest_neighbours
+from giftcli.types import Features, Keypoints
 
 SIZE = (200, 150)
 
@@ -34,8 +35,9 @@ def unit_rows(n: int, dim: int = 32, seed: int = 0) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def described(xy: np.ndarray, desc: np.ndarray, size=SIZE) -> DescribedImage:
-    return DescribedImage(keypoints(xy), {"d": desc}, size)
+def described(xy: np.ndarray, desc: np.ndarray, size=SIZE) -> dict[str, Features]:
+    kps = keypoints(xy)
+    return {"d": Features(kps.xy, desc, kps.scores, size)}
 
 
 def grid_points(n_x: int = 8, n_y: int = 6, step: float = 20.0, origin=(30.0, 25.0)) -> np.ndarray:
@@ -110,13 +112,12 @@ def test_no_valid_keypoints_is_unscored_not_zero() -> None:
     assert score.num_valid == (0, 0) and score.pck((5,)) is None
 
 
-@pytest.mark.parametrize("chunk", [3, 2048])
-def test_nearest_neighbours_is_exact_l2(monkeypatch: pytest.MonkeyPatch, chunk: int) -> None:
-    monkeypatch.setattr(pck_module, "NN_CHUNK", chunk)
+@pytest.mark.parametrize("block", [8, 1 << 22])
+def test_nearest_neighbours_is_exact_l2(block: int) -> None:
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=(17, 8)), rng.normal(size=(23, 8)) * rng.uniform(0.5, 2, (23, 1))
     brute = np.argmin(((a[:, None] - b[None]) ** 2).sum(-1), axis=1)
-    np.testing.assert_array_equal(nearest_neighbours(a, b), brute)
+    np.testing.assert_array_equal(nearest_neighbours(a, b, block), brute)
 
 
 class CountingSIFT:
@@ -125,7 +126,7 @@ class CountingSIFT:
     name = "sift"
 
     def __init__(self) -> None:
-        self.inner = make_descriptor("sift")
+        self.inner = load_descriptor("sift")
         self.calls = 0
 
     def describe(self, image: np.ndarray, kps: Keypoints) -> np.ndarray:
@@ -144,7 +145,7 @@ def test_evaluate_pck_end_to_end(tmp_path: Path, random_weights_dir: Path) -> No
         HomographyPair("other/1-2", "illum", textured, textured, np.eye(3)),
     ]
     sift = CountingSIFT()
-    vcnn = make_descriptor("vcnn", "cpu", random_weights_dir)
+    vcnn = load_descriptor("vcnn", "cpu", random_weights_dir)
     report = evaluate_pck(pairs, DoGDetector(max_keypoints=300), [sift, vcnn])
     assert sift.calls == 2  # each of the two distinct images is described once
     summary = report.summary()
@@ -165,7 +166,7 @@ def test_evaluate_pck_end_to_end(tmp_path: Path, random_weights_dir: Path) -> No
 def test_split_without_scored_pairs_reports_none(tmp_path: Path) -> None:
     blank = write_image(tmp_path / "b.png", np.full((120, 160, 3), 90, np.uint8))
     pairs = [HomographyPair("b/1-2", "es", blank, blank, np.eye(3))]
-    report = evaluate_pck(pairs, DoGDetector(), [make_descriptor("sift")])
+    report = evaluate_pck(pairs, DoGDetector(), [load_descriptor("sift")])
     report.unavailable["gift"] = "no weights"
     assert report.summary()["sift"]["es"]["pck@5"] is None
     json.loads(report.to_json())  # valid JSON: null, not NaN

@@ -13,7 +13,8 @@ from click.testing import CliRunner
 from conftest import has_only_colmap3_tables
 
 from giftcli.cli import cli
-from giftcli.io.hdf5 import read_attrs, read_matches
+from giftcli.io.hdf5 import read_matches
+from giftcli.io.staged_h5 import read_attrs
 
 COMMANDS = ["pairs", "match", "import-colmap", "reconstruct", "pose-eval", "viz"]
 

@@ -14,25 +14,28 @@ import pytest
 
 from giftcli.evaluation.ground_truth import (
     GroundTruthError,
+    cam1_from_cam0,
     load_ground_truth,
     pinhole,
     read_colmap_model,
     read_strecha_camera,
-    relative_pose,
     write_strecha_camera,
 )
 from giftcli.evaluation.pose_eval import (
-    FAILED_DEG,
-    PairResult,
-    evaluate_dataset,
+    PoseEvalConfig,
     evaluate_matches,
     evaluate_pair,
+    evaluate_poses,
+    write_results,
+)
+from giftcli.evaluation.pose_metrics import (
+    FAILED_DEG,
+    PairResult,
     format_table,
     pose_auc,
     rotation_error_deg,
     summarize,
     translation_error_deg,
-    write_results,
 )
 from giftcli.matching.mutual_nn import MatchConfig
 from giftcli.sfm.relative_pose import estimate_relative_pose
@@ -62,6 +65,13 @@ def test_pose_auc_matches_the_area_by_hand():
     assert pose_auc([2.0, 6.0], (5, 10)) == pytest.approx([2.0 / 5, 7.5 / 10])
     assert pose_auc([0.0, 0.0]) == pytest.approx([1.0, 1.0, 1.0])
     assert pose_auc([FAILED_DEG] * 3) == [0.0, 0.0, 0.0]
+
+
+def test_pose_auc_runs_on_numpy_1(monkeypatch):
+    """pyproject allows NumPy >= 1.24, which has no ``np.trapezoid`` (NumPy 2 only)."""
+    monkeypatch.delattr(np, "trapezoid", raising=False)
+    monkeypatch.delattr(np, "trapz", raising=False)
+    assert pose_auc([2.0, 6.0], (5, 10)) == pytest.approx([2.0 / 5, 7.5 / 10])
 
 
 def test_strecha_camera_files(tmp_path):
@@ -129,7 +139,7 @@ def test_relative_pose_is_camera0_to_camera1():
     t0, t1 = np.array([0.1, 0.2, 0.3]), np.array([-1.0, 0.5, 0.2])
     K = np.diag([100.0, 100, 1])
     c0, c1 = pinhole("a", K, R0, t0, 10, 10), pinhole("b", K, R1, t1, 10, 10)
-    R_0to1, t_0to1 = relative_pose(c0, c1)
+    R_0to1, t_0to1 = cam1_from_cam0(c0, c1)
     X = np.array([0.3, -0.7, 5.0])
     np.testing.assert_allclose(R_0to1 @ (R0 @ X + t0) + t_0to1, R1 @ X + t1)
 
@@ -139,7 +149,8 @@ def test_small_errors_with_good_matches(posed_scene, scene_matches, estimator, m
     features, matches = scene_matches
     _, cameras = load_ground_truth(posed_scene)
     pairs = [(a, b) for a in sorted(cameras) for b in sorted(cameras) if a < b]
-    results = evaluate_matches("planes", cameras, features, matches, pairs, 1.0, estimator)
+    config = PoseEvalConfig(estimator=estimator, threshold_px=1.0)
+    results = evaluate_matches("planes", cameras, features, matches, pairs, config)
     assert len(results) == 10 and all(r.success for r in results)
     assert max(r.err_R_deg for r in results) < max_err_R_deg  # OpenCV has no refinement
     assert np.median([r.err_t_deg for r in results]) < 2.0
@@ -166,7 +177,7 @@ def test_degenerate_pairs_count_as_180_degrees(posed_scene, scene_matches, tmp_p
         ("view00.png", "view02.png"),
         ("view01.png", "view02.png"),
     ]
-    results = evaluate_matches("planes", cameras, features, degenerate, pairs)
+    results = evaluate_matches("planes", cameras, features, degenerate, pairs, PoseEvalConfig())
     assert [r.num_matches for r in results[:2]] == [4, 0]
     for r in results[:2]:
         assert (r.success, r.err_R_deg, r.err_t_deg, r.num_inliers) == (False, 180, 180, 0)
@@ -180,7 +191,8 @@ def test_degenerate_pairs_count_as_180_degrees(posed_scene, scene_matches, tmp_p
     # Garbage correspondences: the estimator fails, or its answer is scored as it is.
     rng = np.random.default_rng(0)
     k0, k1 = rng.uniform(0, 320, (60, 2)), rng.uniform(0, 240, (60, 2))
-    junk = evaluate_pair("planes", cameras["view00.png"], cameras["view01.png"], k0, k1)
+    view0, view1 = cameras["view00.png"], cameras["view01.png"]
+    junk = evaluate_pair("planes", view0, view1, k0, k1, PoseEvalConfig())
     assert junk.err_R_deg > 5 or not junk.success
     failed = estimate_relative_pose(
         k0[:4], k1[:4], cameras["view00.png"].to_pycolmap(), cameras["view01.png"].to_pycolmap()
@@ -190,14 +202,17 @@ def test_degenerate_pairs_count_as_180_degrees(posed_scene, scene_matches, tmp_p
 
 def test_dataset_run_writes_table_json_and_csv(posed_scene, scene_matches, tmp_path):
     features, matches = scene_matches
-    results, summaries = evaluate_dataset(
+    report = evaluate_poses(
         posed_scene,
         tmp_path,
-        None,
-        MatchConfig(),
-        "consecutive",
+        PoseEvalConfig(pairs="consecutive", matcher=MatchConfig()),
         features=features,
         matches=matches,
+    )
+    results, summaries = report.results, report.summaries
+    assert (report.pairs_csv, report.summary_json) == (
+        tmp_path / "pose_pairs.csv",
+        tmp_path / "pose_summary.json",
     )
     assert [(r.name0, r.name1) for r in results] == [
         (f"view0{i}.png", f"view0{i + 1}.png") for i in range(4)
@@ -213,12 +228,10 @@ def test_dataset_run_writes_table_json_and_csv(posed_scene, scene_matches, tmp_p
     bad = tmp_path / "pairs.txt"
     bad.write_text("view00.png nothere.png\n")
     with pytest.raises(GroundTruthError, match="without ground truth .*nothere.png"):
-        evaluate_dataset(
+        evaluate_poses(
             posed_scene,
             tmp_path / "x",
-            None,
-            MatchConfig(),
-            bad,
+            PoseEvalConfig(pairs=bad),
             features=features,
             matches=matches,
         )

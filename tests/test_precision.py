@@ -16,7 +16,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from giftcli.features.descriptors import make_descriptor
+from giftcli.features.descriptors import load_descriptor
 from giftcli.features.detectors import DoGDetector
 from giftcli.io.images import read_image
 from giftcli.model.networks import relu_
@@ -61,7 +61,7 @@ def test_bf16_descriptors_agree_with_fp32(name, pair):
     images, keypoints = pair
     described = {
         p: [
-            make_descriptor(name, "cpu", precision=p).describe(im, k)
+            load_descriptor(name, "cpu", precision=p).describe(im, k)
             for im, k in zip(images, keypoints, strict=True)
         ]
         for p in ("fp32", "bf16")

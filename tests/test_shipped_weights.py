@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from giftcli.data.synthetic_views import project_points
-from giftcli.features.descriptors import make_descriptor
+from giftcli.features.descriptors import load_descriptor
 from giftcli.features.detectors import DoGDetector
 from giftcli.io.images import read_image
 from giftcli.model.weights import read_manifest, weights_dir
@@ -42,7 +42,7 @@ def rotation_scores(name: str) -> tuple[float, float]:
     """(precision, chance precision) of a shipped model on the rot90 pair."""
     img0, img1 = read_image(PAIR / "1.png"), read_image(PAIR / "2.png")
     detector = DoGDetector(max_keypoints=512)
-    desc = make_descriptor(name, "cpu")
+    desc = load_descriptor(name, "cpu")
     k0, k1 = detector.detect(img0), detector.detect(img1)
     d0, d1 = desc.describe(img0, k0), desc.describe(img1, k1)
     rng = np.random.default_rng(0)

@@ -9,12 +9,13 @@ import pytest
 import torch
 
 from giftcli.data.synthetic_views import project_points
+from giftcli.model.group_sampling import GIFT_GRID, GroupGrid
 from giftcli.training.homography_modes import (
     AUTHORS_MODES,
     MOTION_MIXES,
     MotionMode,
     local_scale_rotation,
-    sample_homography,
+    sample_motion,
 )
 from giftcli.training.samples import (
     SIMULATED_SIZES,
@@ -34,7 +35,7 @@ def test_authors_mode_probabilities_sum_to_one() -> None:
 @pytest.mark.parametrize("seed", range(20))
 def test_sampled_homography_maps_the_quad_onto_the_image(seed: int) -> None:
     rng = np.random.default_rng(seed)
-    H, mode = sample_homography(320, 240, rng)
+    H, mode = sample_motion(320, 240, rng)
     assert mode in {m.name for m in AUTHORS_MODES}
     assert np.isfinite(H).all() and abs(np.linalg.det(H)) > 1e-8
     # image 1's centre comes from somewhere near image 0 (no wild warps)
@@ -46,7 +47,7 @@ def test_rotation_only_mode_gives_uniform_rotations_up_to_60_degrees() -> None:
     mode = (MotionMode("rot", 1.0, log2_scale=0.0, rotation_deg=60.0, rotation_uniform=True),)
     angles = []
     for seed in range(200):
-        H, _ = sample_homography(320, 240, np.random.default_rng(seed), mode)
+        H, _ = sample_motion(320, 240, np.random.default_rng(seed), mode)
         scale, angle = local_scale_rotation(H, np.array([[160.0, 120.0]]))
         assert scale[0] == pytest.approx(1.0, abs=1e-6)
         angles.append(angle[0])
@@ -68,7 +69,7 @@ def test_wide_mixes_reach_large_zooms_and_turns(mix: str, max_turn: float) -> No
     centre = np.array([[160.0, 120.0]])
     zooms, turns = [], []
     for _ in range(800):
-        H, name = sample_homography(320, 240, rng, MOTION_MIXES[mix])
+        H, name = sample_motion(320, 240, rng, MOTION_MIXES[mix])
         scale, angle = local_scale_rotation(H, project_points(np.linalg.inv(H), centre))
         if name == "scale_wide":
             zooms.append(abs(np.log2(scale[0])))
@@ -181,7 +182,7 @@ def test_sample_correspondences_follow_the_homography(tmp_path, texture) -> None
         paths.append(p)
     cfg = SampleConfig(width=160, height=120, num_points=64, label_noise_px=3.0, grid_interval=8)
     pool = ImagePool(paths, max_side=320)
-    sample = make_sample(pool, 0, cfg, np.random.default_rng(3), 0.5)
+    sample = make_sample(pool, 0, cfg, np.random.default_rng(3), GIFT_GRID)
     assert sample is not None
     assert sample.image0.shape == sample.image1.shape == (120, 160, 3)
     err = np.abs(project_points(sample.H_0to1, sample.points0) - sample.points1)
@@ -210,3 +211,26 @@ def test_sample_correspondences_follow_the_homography(tmp_path, texture) -> None
     noisy = simulate_detections(sample, cfg, np.random.default_rng(4))
     spread = np.log2(noisy.sizes1[:n] / noisy.sizes0 / scale).std()
     assert 0.05 < spread < 0.2  # cfg.window_noise[0] = 0.1 octave
+
+
+def test_sample_offsets_use_the_grid_steps(tmp_path, texture) -> None:
+    """The stage-1 alignment counts rotations in the grid's own step, not a fixed 45 deg."""
+    import cv2
+
+    paths = []
+    for i in range(2):
+        p = tmp_path / f"{i}.png"
+        cv2.imwrite(str(p), np.roll(texture, 37 * i, axis=1)[:, :, ::-1])
+        paths.append(p)
+    cfg = SampleConfig(width=160, height=120, num_points=64, modes=MOTION_MIXES["wide-full"])
+    pool = ImagePool(paths, max_side=320)
+    grid = GroupGrid(num_scales=3, scale_step=0.7, rotations_deg=(-10.0, 0.0, 10.0))
+    differs = False
+    for seed in range(4):
+        sample = make_sample(pool, 0, cfg, np.random.default_rng(seed), grid)
+        assert sample is not None
+        scale, angle = local_scale_rotation(sample.H_0to1, sample.points0)
+        np.testing.assert_array_equal(sample.rotation_offset, np.rint(angle / 10.0))
+        np.testing.assert_array_equal(sample.scale_offset, np.rint(np.log(scale) / np.log(0.7)))
+        differs |= bool((sample.rotation_offset != np.rint(angle / 45.0)).any())
+    assert differs  # turns of 5 deg and more: 10 and 45 deg steps disagree

@@ -6,13 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from giftcli.evaluation.pictures import (
-    INLIER_RGB,
-    OUTLIER_RGB,
-    draw_keypoints,
-    draw_matches,
-    write_png,
-)
+from giftcli.evaluation.pictures import INLIER_RGB, OUTLIER_RGB, draw_keypoints, draw_matches
+from giftcli.io.images import write_png
 
 
 def near(pixel: np.ndarray, colour: tuple[int, int, int], tol: int = 40) -> bool:

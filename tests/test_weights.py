@@ -163,3 +163,24 @@ def test_weights_dir_from_environment(monkeypatch, random_weights_dir):
     assert digest == read_manifest(random_weights_dir)["vcnn"]["sha256"]
     monkeypatch.delenv(WEIGHTS_ENV)
     assert (weights_dir() / "manifest.json").is_file()  # the shipped manifest
+
+
+def test_manifest_settings_that_differ_from_the_architecture_are_said(weights_copy, caplog):
+    """Weights trained with other settings (here gift-dw before interpolated windows) are
+    built as their manifest says, and the load says how they differ from the table."""
+    from dataclasses import replace
+
+    old = replace(
+        ARCHITECTURES["gift-dw"],
+        window=replace(ARCHITECTURES["gift-dw"].window, interpolate=False),
+    )
+    register_weights("gift-dw", build_model(old), weights_copy / "old-dw.pt")
+    with caplog.at_level("WARNING", logger="giftcli"):
+        model, _ = load_model("gift-dw", directory=weights_copy)
+    assert model.settings == old
+    assert "gift-dw was trained with other settings" in caplog.text
+    assert "window.interpolate=False (not True)" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="giftcli"):
+        load_model("gift", directory=weights_copy)
+    assert caplog.text == ""  # settings as in the table: nothing to say

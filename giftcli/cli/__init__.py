@@ -1,6 +1,6 @@
-"""The ``gift`` command line: click parsing only, over the typed ``giftcli`` API.
+"""The ``gift`` command line: click parsing only, over the public ``giftcli`` API.
 
-Each area's commands live in their own module and are registered here.
+Each command group lives in its own module and is registered here.
 """
 
 from __future__ import annotations
@@ -8,12 +8,14 @@ from __future__ import annotations
 import click
 
 from .. import __version__
-from ..runtime.cpu_defaults import apply_cpu_runtime_defaults
 from .bench import bench
-from .common import DEBUG_ENV, GiftGroup
+from .colmap import import_colmap, reconstruct
 from .extract import extract
-from .pipeline import import_colmap, match, pairs, pose_eval, reconstruct, viz
+from .match import match, pairs
+from .policy import DEBUG_ENV, GiftGroup
+from .pose_eval import pose_eval
 from .train import train
+from .viz import viz
 
 
 @click.group(cls=GiftGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -41,6 +43,4 @@ cli.add_command(train)
 
 def main() -> None:
     """Console-script entry point."""
-    # read when torch loads: the commands import it lazily
-    apply_cpu_runtime_defaults()
     cli(prog_name="gift")

@@ -6,18 +6,17 @@ from pathlib import Path
 
 import click
 
-from .common import (
+from ..data.synthetic_views import ER_MAX_DEG, SPLITS
+from ..evaluation.sweeps import SWEEPS
+from .options import (
+    descriptor_choice,
+    detector_option,
     device_option,
-    fail,
-    load_descriptors,
-    logger,
     precision_option,
     quiet_option,
-    setup_logging,
+    weights_option,
 )
-
-DESCRIPTOR_CHOICES = ["gift", "gift-dw", "gift-r", "vcnn", "sift"]
-SPLIT_CHOICES = ["illum", "view", "es", "er"]
+from .policy import fail, logger, setup_logging
 
 
 def _parse_size(ctx: click.Context, param: click.Parameter, value: str) -> tuple[int, int]:
@@ -45,16 +44,14 @@ def _parse_values(ctx: click.Context, param: click.Parameter, value: str | None)
 descriptor_option = click.option(
     "--descriptor",
     "descriptor_names",
-    type=click.Choice(DESCRIPTOR_CHOICES),
+    type=descriptor_choice,
     multiple=True,
     default=("gift", "sift"),
     show_default=True,
     help="repeat to compare several at the same keypoints",
 )
 detector_options = [
-    click.option(
-        "--detector", type=click.Choice(["dog", "grid"]), default="dog", show_default=True
-    ),
+    detector_option,
     click.option(
         "--max-keypoints",
         type=click.IntRange(min=1),
@@ -70,11 +67,6 @@ detector_options = [
         help="grid detector (dense mode) spacing in px",
     ),
 ]
-weights_option = click.option(
-    "--weights",
-    type=click.Path(exists=True, file_okay=False, path_type=Path),
-    help="weights folder with a manifest.json (default: the shipped weights)",
-)
 
 
 def _apply(options):
@@ -135,6 +127,7 @@ def pck(
     """
     from ..data.homography_pairs import load_pairs
     from ..evaluation.pck import evaluate_pck
+    from ..features.descriptors import load_descriptors
     from ..features.detectors import make_detector
     from ..runtime.atomic import atomic_write_text
 
@@ -165,9 +158,9 @@ def pck(
 @click.option(
     "--split",
     "splits",
-    type=click.Choice(SPLIT_CHOICES),
+    type=click.Choice(SPLITS),
     multiple=True,
-    default=tuple(SPLIT_CHOICES),
+    default=SPLITS,
     show_default=True,
 )
 @click.option(
@@ -180,7 +173,7 @@ def pck(
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option(
     "--er-range",
-    type=click.Choice(["code", "paper"]),
+    type=click.Choice(sorted(ER_MAX_DEG)),
     default="code",
     show_default=True,
     help="ER rotations: U(-90, 90) deg as the authors' code, or U(-180, 180) as the paper",
@@ -276,9 +269,9 @@ def make_synthetic(
 @click.option(
     "--kind",
     "kinds",
-    type=click.Choice(["rotation", "scale"]),
+    type=click.Choice(sorted(SWEEPS)),
     multiple=True,
-    default=("rotation", "scale"),
+    default=tuple(SWEEPS),
     show_default=True,
 )
 @descriptor_option
@@ -329,6 +322,7 @@ def sweep(
     """PCK as rotation (0-180 deg) and scale (1x-4x) grow, as CSV, PNG plot and table."""
     from ..data.synthetic_views import crop_to_size
     from ..evaluation.sweeps import sweep_pck, write_sweep
+    from ..features.descriptors import load_descriptors
     from ..features.detectors import make_detector
     from ..io.images import list_images, read_image
 

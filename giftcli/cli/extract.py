@@ -2,49 +2,51 @@
 
 from __future__ import annotations
 
-import contextlib
 from pathlib import Path
 
 import click
 
-from .common import (
+from ..features.presets import PRESETS
+from .options import (
     colmap_schema_option,
+    descriptor_choice,
+    detector_option,
     device_option,
-    fail,
-    logger,
+    existing_file,
+    output_file,
     precision_option,
     quiet_option,
-    setup_logging,
-    usage_error,
+    weights_option,
 )
+from .policy import fail, logger, setup_logging, usage_error
+
+SETTINGS = ("descriptor", "detector", "max_keypoints", "grid_step", "resize_max")
+"""The options that :class:`giftcli.features.presets.ExtractSettings` holds."""
 
 
 @click.command()
 @click.argument("image_dir", type=click.Path(file_okay=False, path_type=Path))
-@click.option(
-    "-o",
-    "--output",
-    type=click.Path(dir_okay=False, path_type=Path),
-    help="features file (hloc HDF5 layout)",
-)
+@click.option("-o", "--output", type=output_file, help="features file (hloc HDF5 layout)")
 @click.option(
     "--colmap-db",
-    type=click.Path(dir_okay=False, path_type=Path),
+    type=output_file,
     help="write into a COLMAP database instead of (or as well as) HDF5",
 )
 @colmap_schema_option
 @click.option(
     "--image-list",
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    type=existing_file,
     help="file with one image name (relative to IMAGE_DIR) per line",
 )
-@click.option("--detector", type=click.Choice(["dog", "grid"]), default="dog", show_default=True)
 @click.option(
-    "--descriptor",
-    type=click.Choice(["gift", "gift-dw", "gift-r", "sift", "vcnn"]),
-    default="gift",
+    "--preset",
+    type=click.Choice(sorted(PRESETS)),
+    default="gift-dog-4k",
     show_default=True,
+    help="named settings; the options below, when given, change them",
 )
+@detector_option
+@click.option("--descriptor", type=descriptor_choice, default="gift", show_default=True)
 @click.option(
     "--max-keypoints",
     type=click.IntRange(min=1),
@@ -67,11 +69,7 @@ from .common import (
     help="work on images downscaled to this longer side (0: full size); "
     "keypoints are always in original image coordinates",
 )
-@click.option(
-    "--weights",
-    type=click.Path(exists=True, file_okay=False, path_type=Path),
-    help="weights folder with a manifest.json (default: the shipped weights)",
-)
+@weights_option
 @click.option(
     "--max-memory",
     type=click.FloatRange(min=0, min_open=True),
@@ -83,59 +81,52 @@ from .common import (
 @precision_option
 @click.option("--overwrite", is_flag=True, help="recompute every image, replace the output")
 @quiet_option
+@click.pass_context
 def extract(
+    ctx: click.Context,
     image_dir: Path,
     output: Path | None,
     colmap_db: Path | None,
     colmap_schema: int | None,
     image_list: Path | None,
-    detector: str,
-    descriptor: str,
-    max_keypoints: int,
-    grid_step: int,
-    resize_max: int,
+    preset: str,
     weights: Path | None,
     max_memory: float | None,
     device: str,
     precision: str,
     overwrite: bool,
     quiet: bool,
+    **settings: object,
 ) -> None:
     """Detect keypoints and describe them for every image under IMAGE_DIR."""
-    from ..features.descriptors import make_descriptor
-    from ..features.detectors import make_detector
-    from ..features.extraction import H5FeatureSink, TeeSink, extract_features, provenance
-    from ..runtime.devices import resolve_device
-    from ..runtime.memory_guard import GB
+    from dataclasses import replace
+
+    from ..features.extraction import extract as run_extract
 
     setup_logging(quiet)
     if output is None and colmap_db is None:
         usage_error("give an output: -o feats.h5 and/or --colmap-db db.db")
     if colmap_schema is not None and colmap_db is None:
         usage_error("--colmap-schema needs --colmap-db")
-    det = make_detector(detector, max_keypoints=max_keypoints, grid_step=grid_step)
-    desc = make_descriptor(descriptor, resolve_device(device), weights, precision)
-    attrs = provenance(det, desc, resize_max)
-    with contextlib.ExitStack() as stack:
-        with contextlib.ExitStack() as opened:  # a sink that fails to open aborts those before
-            sinks = []
-            if output is not None:
-                sinks.append(H5FeatureSink(output, attrs, overwrite=overwrite))
-                opened.callback(sinks[-1].abort)
-            if colmap_db is not None:
-                from ..io.colmap.database import ColmapFeatureSink
-                from ..io.colmap.schema import schema_kept
-
-                schema = stack.enter_context(schema_kept(colmap_db, colmap_schema, overwrite))
-                sinks.append(
-                    ColmapFeatureSink(colmap_db, image_dir, attrs, overwrite, schema=schema)
-                )
-            opened.pop_all()
-        sink = sinks[0] if len(sinks) == 1 else TeeSink(sinks)
-        budget = None if max_memory is None else int(max_memory * GB)
-        report = extract_features(
-            image_dir, sink, det, desc, resize_max, image_list, not quiet, budget
-        )
+    given = {
+        k: v
+        for k, v in settings.items()
+        if ctx.get_parameter_source(k) is not click.core.ParameterSource.DEFAULT
+    }
+    report = run_extract(
+        image_dir,
+        output,
+        replace(PRESETS[preset], **given),
+        colmap_db=colmap_db,
+        colmap_schema=colmap_schema,
+        image_list=image_list,
+        weights=weights,
+        device=device,
+        precision=precision,
+        max_memory_gb=max_memory,
+        overwrite=overwrite,
+        progress=not quiet,
+    )
     logger.info(
         "extracted %d image(s), skipped %d already done, %d without keypoints, %d failed",
         len(report.done),

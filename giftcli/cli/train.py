@@ -6,7 +6,11 @@ from pathlib import Path
 
 import click
 
-from .common import device_option, fail, logger, precision_option, quiet_option, setup_logging
+from ..model.weights import ARCHITECTURES
+from ..training.homography_modes import MOTION_MIXES
+from ..training.triplet_loss import MINING_RULES
+from .options import device_option, precision_option, quiet_option
+from .policy import fail, logger, setup_logging
 
 
 @click.command()
@@ -20,7 +24,7 @@ from .common import device_option, fail, logger, precision_option, quiet_option,
 )
 @click.option(
     "--model",
-    type=click.Choice(["gift", "gift-dw", "gift-r", "vcnn"]),
+    type=click.Choice(sorted(ARCHITECTURES)),
     default="gift",
     show_default=True,
     help="gift-dw: gift with group windows at the detected scale and orientation",
@@ -77,14 +81,14 @@ from .common import device_option, fail, logger, precision_option, quiet_option,
 @click.option("--val-every", type=click.IntRange(min=1), default=200, show_default=True)
 @click.option(
     "--mining",
-    type=click.Choice(["random", "last"]),
+    type=click.Choice(MINING_RULES),
     default="random",
     show_default=True,
     help="negative: a random margin violator, or the last in raster order (reference)",
 )
 @click.option(
     "--motion",
-    type=click.Choice(["authors", "wide-half", "wide-full"]),
+    type=click.Choice(MOTION_MIXES),
     default="authors",
     show_default=True,
     help="homography mix: the reference's six modes, or half of them plus wide zooms and "
@@ -134,7 +138,6 @@ def train(
     from ..io.images import list_images, read_name_list
     from ..model.precision import resolve_precision
     from ..runtime.devices import resolve_device
-    from ..training.homography_modes import MOTION_MIXES
     from ..training.samples import SampleConfig
     from ..training.trainer import TrainConfig, Trainer
 

@@ -20,11 +20,10 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from .. import __version__
-from ..io.images import IMAGE_EXTENSIONS, read_image, resize_max
+from ..io.images import IMAGE_EXTENSIONS, encode_png, read_image, resize_max
 from ..runtime.atomic import prepare_output
 from ..runtime.errors import GiftError
 from ..runtime.progress import progress_bar
@@ -149,13 +148,6 @@ def read_pair(
     return image0, image1, adjust_homography(pair.H_0to1, scale0, scale1)
 
 
-def _encode_png(image: np.ndarray) -> bytes:
-    ok, data = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise RuntimeError("OpenCV could not encode a PNG")
-    return data.tobytes()
-
-
 def _write_split(
     out: Path,
     split: str,
@@ -176,8 +168,8 @@ def _write_split(
         for i, (image0, image1, H, record) in enumerate(items):
             folder = tmp / f"{i:04d}"
             folder.mkdir()
-            (folder / "1.png").write_bytes(_encode_png(image0))
-            (folder / "2.png").write_bytes(_encode_png(image1))
+            (folder / "1.png").write_bytes(encode_png(image0))
+            (folder / "2.png").write_bytes(encode_png(image1))
             (folder / "H_1_2").write_text(format_homography(H))
             records[folder.name] = record
         info = {**info, "gift_version": __version__, "split": split, "pairs": records}

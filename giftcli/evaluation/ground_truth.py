@@ -75,8 +75,8 @@ def pinhole(
     )
 
 
-def relative_pose(image0: PosedImage, image1: PosedImage) -> tuple[np.ndarray, np.ndarray]:
-    """Ground-truth ``(R_0to1, t_0to1)``: camera 0 coordinates to camera 1 coordinates."""
+def cam1_from_cam0(image0: PosedImage, image1: PosedImage) -> tuple[np.ndarray, np.ndarray]:
+    """The true relative pose ``(R_0to1, t_0to1)``: camera 0 coordinates to camera 1's."""
     R_0to1 = image1.R @ image0.R.T
     return R_0to1, image1.t - R_0to1 @ image0.t
 

@@ -18,49 +18,31 @@ from __future__ import annotations
 import json
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
-from typing import Protocol
 
 import numpy as np
 
 from ..data.homography_pairs import HPATCHES_MAX_SIDE, HomographyPair, adjust_homography
 from ..data.synthetic_views import SPLITS, project_points
 from ..features.descriptors import DESCRIPTORS
-from ..features.detectors import DoGDetector, GridDetector, Keypoints
 from ..io.images import read_image, resize_max
+from ..matching.mutual_nn import nearest_neighbours
 from ..runtime.progress import progress_bar
+from ..types import Descriptor, Detector, Features
 
 THRESHOLDS = (1, 2, 5)
 """PCK thresholds in px: the paper reports PCK@5, the authors' code also @2 and @1."""
-NN_CHUNK = 2048
-"""Query rows per nearest-neighbour block: bounds memory for dense keypoint sets."""
-
-
-class Descriptor(Protocol):
-    """What PCK needs of a descriptor (``giftcli.features.descriptors`` ones fit)."""
-
-    name: str
-
-    def describe(self, image: np.ndarray, keypoints: Keypoints) -> np.ndarray: ...
-
-
-@dataclass
-class DescribedImage:
-    """One image's keypoints and, for every descriptor name, their (N, D) descriptors."""
-
-    keypoints: Keypoints
-    descriptors: dict[str, np.ndarray]
-    size: tuple[int, int]  # (W, H)
 
 
 def detect_and_describe(
-    image: np.ndarray, detector: DoGDetector | GridDetector, descriptors: list[Descriptor]
-) -> DescribedImage:
-    """Detect once and describe the same keypoints with every descriptor.
+    image: np.ndarray, detector: Detector, descriptors: list[Descriptor]
+) -> dict[str, Features]:
+    """Detect once and describe the same keypoints with every descriptor (by name).
 
     Raises:
         ValueError: a descriptor returned the wrong number of rows or non-finite values.
     """
     keypoints = detector.detect(image)
+    size = (image.shape[1], image.shape[0])
     out = {}
     for d in descriptors:
         desc = np.asarray(d.describe(image, keypoints), np.float32)
@@ -70,8 +52,8 @@ def detect_and_describe(
             )
         if not np.isfinite(desc).all():
             raise ValueError(f"descriptor {d.name!r} returned non-finite values")
-        out[d.name] = desc
-    return DescribedImage(keypoints, out, (image.shape[1], image.shape[0]))
+        out[d.name] = Features(keypoints.xy, desc, keypoints.scores, size)
+    return out
 
 
 def inside_image(xy: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -79,18 +61,6 @@ def inside_image(xy: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     w, h = size
     x, y = xy[:, 0], xy[:, 1]
     return (x >= -0.5) & (x < w - 0.5) & (y >= -0.5) & (y < h - 0.5)
-
-
-def nearest_neighbours(desc0: np.ndarray, desc1: np.ndarray) -> np.ndarray:
-    """(N0,) int64 index of each row of ``desc0``'s L2 nearest row in ``desc1`` (N1 > 0)."""
-    d0, d1 = desc0.astype(np.float32), desc1.astype(np.float32)
-    sq1 = (d1 * d1).sum(axis=1)
-    out = np.empty(len(d0), np.int64)
-    for start in range(0, len(d0), NN_CHUNK):
-        block = d0[start : start + NN_CHUNK]
-        # ||a - b||^2 = |a|^2 + |b|^2 - 2ab; |a|^2 is the same for every b
-        out[start : start + NN_CHUNK] = np.argmin(sq1[None] - 2.0 * block @ d1.T, axis=1)
-    return out
 
 
 @dataclass
@@ -138,21 +108,23 @@ def _correct_counts(
 
 
 def score_pair(
-    image0: DescribedImage,
-    image1: DescribedImage,
+    image0: dict[str, Features],
+    image1: dict[str, Features],
     H_0to1: np.ndarray,
     thresholds: tuple[float, ...] = THRESHOLDS,
 ) -> dict[str, PairScore]:
-    """PCK counts of every descriptor the two images were described with."""
+    """PCK counts of every descriptor the two images were described with
+    (:func:`detect_and_describe`: the same keypoints for every descriptor)."""
     H_0to1 = np.asarray(H_0to1, np.float64)
-    xy0 = image0.keypoints.xy.astype(np.float64)
-    xy1 = image1.keypoints.xy.astype(np.float64)
+    first0, first1 = next(iter(image0.values())), next(iter(image1.values()))
+    xy0 = first0.keypoints.astype(np.float64)
+    xy1 = first1.keypoints.astype(np.float64)
     H_1to0 = np.linalg.inv(H_0to1)
-    keep0 = inside_image(project_points(H_0to1, xy0), image1.size)
-    keep1 = inside_image(project_points(H_1to0, xy1), image0.size)
+    keep0 = inside_image(project_points(H_0to1, xy0), first1.image_size)
+    keep1 = inside_image(project_points(H_1to0, xy1), first0.image_size)
     out = {}
-    for name, desc0 in image0.descriptors.items():
-        d0, d1 = desc0[keep0], image1.descriptors[name][keep1]
+    for name, features0 in image0.items():
+        d0, d1 = features0.descriptors[keep0], image1[name].descriptors[keep1]
         out[name] = PairScore(
             (len(xy0), len(xy1)),
             (int(keep0.sum()), int(keep1.sum())),
@@ -294,7 +266,7 @@ class PCKReport:
 
 def evaluate_pck(
     pairs: list[HomographyPair],
-    detector: DoGDetector | GridDetector,
+    detector: Detector,
     descriptors: list[Descriptor],
     thresholds: tuple[float, ...] = THRESHOLDS,
     progress: bool = False,
@@ -318,7 +290,7 @@ def evaluate_pck(
     )
     cache: OrderedDict = OrderedDict()
 
-    def described(path) -> tuple[DescribedImage, np.ndarray]:
+    def described(path) -> tuple[dict[str, Features], np.ndarray]:
         if path not in cache:
             image, scale = resize_max(read_image(path), max_side)
             cache[path] = (detect_and_describe(image, detector, descriptors), scale)

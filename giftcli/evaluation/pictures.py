@@ -1,17 +1,13 @@
 """Pictures: matches of an image pair (inliers green, outliers red) and keypoints.
 
 Images are (H, W, 3) uint8 RGB and keypoints (N, 2) in pixel-centre coordinates, as
-everywhere in gift; pictures are written as PNG with OpenCV, atomically.
+everywhere in gift; pictures are written with :func:`giftcli.io.images.write_png`.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import cv2
 import numpy as np
-
-from ..runtime.atomic import atomic_write_bytes
 
 INLIER_RGB = (0, 200, 0)
 OUTLIER_RGB = (230, 0, 0)
@@ -75,15 +71,3 @@ def draw_keypoints(
     for p in np.asarray(keypoints, np.float64).reshape(-1, 2):
         cv2.circle(canvas, _fixed(p), 3 << _SHIFT, colour, 1, cv2.LINE_AA, _SHIFT)
     return canvas
-
-
-def write_png(path: Path, image: np.ndarray) -> None:
-    """Write an (H, W, 3) uint8 RGB picture as PNG, atomically.
-
-    Raises:
-        ValueError: OpenCV could not encode it.
-    """
-    ok, data = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise ValueError(f"{path}: could not encode the picture as PNG")
-    atomic_write_bytes(Path(path), data.tobytes())

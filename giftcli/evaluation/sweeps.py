@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from ..data.synthetic_views import rotation_homography, scale_homography, warp_homography
-from ..features.detectors import DoGDetector, GridDetector
 from ..runtime.atomic import atomic_write_bytes, atomic_write_text
 from ..runtime.progress import progress_bar
-from .pck import THRESHOLDS, Descriptor, PairScore, detect_and_describe, mean_pck, score_pair
+from ..types import Descriptor, Detector
+from .pck import THRESHOLDS, PairScore, detect_and_describe, mean_pck, score_pair
 
 SWEEPS = {
     "rotation": (0, 30, 60, 90, 120, 150, 180),
@@ -113,7 +113,7 @@ def sweep_homography(kind: str, value: float, size: tuple[int, int]) -> np.ndarr
 
 def sweep_pck(
     images: list[np.ndarray],
-    detector: DoGDetector | GridDetector,
+    detector: Detector,
     descriptors: list[Descriptor],
     kind: str,
     values: tuple[float, ...] | None = None,
@@ -139,7 +139,7 @@ def sweep_pck(
         for i, k in bar:
             if i != f0_index:
                 f0, f0_index = detect_and_describe(images[i], detector, descriptors), i
-            size = f0.size
+            size = next(iter(f0.values())).image_size
             H = sweep_homography(kind, values[k], size)
             background = images[(i + 1) % len(images)] if len(images) > 1 else None
             image1 = warp_homography(images[i], H, size, background)

@@ -1,13 +1,15 @@
 """Descriptors behind one interface: ``describe(image, keypoints) -> (N, D)``.
 
-``gift`` and ``gift-r`` are the GIFT networks, ``vcnn`` the paper's vanilla-CNN
-baseline and ``sift`` OpenCV's SIFT computed at the detector's keypoints (with their
-DoG scale and orientation). Every descriptor is float32 and L2-normalised; learned
-ones compute in the precision they were built with (giftcli/model/precision.py).
+``gift`` and ``gift-r`` are the GIFT networks, ``gift-dw`` GIFT with its group windows
+placed by each keypoint's detected scale and orientation, ``vcnn`` the paper's
+vanilla-CNN baseline and ``sift`` OpenCV's SIFT computed at the detector's keypoints
+(with their DoG scale and orientation). Every descriptor is float32 and L2-normalised;
+learned ones compute in the precision they were built with (giftcli/model/precision.py).
 """
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import cv2
@@ -18,14 +20,24 @@ from ..io.images import to_gray
 from ..model.descriptor_models import GIFTModel, VCNNModel
 from ..model.networks import l2_normalize
 from ..model.precision import DTYPES, resolve_precision
-from ..model.weights import ARCHITECTURES, load_model
-from .detectors import Keypoints
+from ..model.weights import ARCHITECTURES, WeightsError, load_model
+from ..runtime.devices import resolve_device
+from ..types import Keypoints
+
+logger = logging.getLogger("giftcli")
 
 DESCRIPTORS = ("gift", "gift-dw", "gift-r", "vcnn", "sift")
+"""The descriptors by name (``--descriptor``), in table order: every learned
+architecture of :data:`giftcli.model.weights.ARCHITECTURES`, and SIFT."""
+
+
+def as_keypoints(keypoints: Keypoints | np.ndarray) -> Keypoints:
+    """Keypoints as they are, or (N, 2) positions as upright, unmeasured keypoints."""
+    return keypoints if isinstance(keypoints, Keypoints) else Keypoints.from_xy(keypoints)
 
 
 class LearnedDescriptor:
-    """A GIFT / GIFT-R / VCNN model used as a descriptor, in ``precision`` (fp32/bf16)."""
+    """A GIFT / GIFT-R / GIFT-DW / VCNN model used as a descriptor, in ``precision``."""
 
     def __init__(
         self, name: str, model: GIFTModel | VCNNModel, sha256: str, precision: str = "fp32"
@@ -35,9 +47,17 @@ class LearnedDescriptor:
         self.sha256 = sha256
         self.dim = model.dim
         self.precision = precision
+        self.uses_orientation = model.settings.window.mode == "detector"
+        """Whether the descriptor depends on the keypoints' detected orientation (and
+        scale); the others give one descriptor per position."""
 
-    def describe(self, image: np.ndarray, keypoints: Keypoints) -> np.ndarray:
-        """(H, W, 3) uint8 RGB image + keypoints -> (N, D) float32 descriptors."""
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    def describe(self, image: np.ndarray, keypoints: Keypoints | np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 RGB image + keypoints (or (N, 2) positions) -> (N, D) float32."""
+        keypoints = as_keypoints(keypoints)
         sizes, angles = (keypoints.sizes, keypoints.angles) if keypoints.measured else (None, None)
         return self.model.describe(image, keypoints.xy, sizes, angles, dtype=DTYPES[self.precision])
 
@@ -49,11 +69,15 @@ class SIFTDescriptor:
     dim = 128
     sha256 = ""
     precision = "fp32"
+    uses_orientation = True
+    device = torch.device("cpu")
 
     def __init__(self) -> None:
         self.sift = cv2.SIFT_create(enable_precise_upscale=True)
 
-    def describe(self, image: np.ndarray, keypoints: Keypoints) -> np.ndarray:
+    def describe(self, image: np.ndarray, keypoints: Keypoints | np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 RGB image + keypoints (or (N, 2) positions) -> (N, 128) float32."""
+        keypoints = as_keypoints(keypoints)
         if len(keypoints) == 0:
             return np.zeros((0, self.dim), np.float32)
         cv_kps = keypoints.to_cv()
@@ -63,9 +87,9 @@ class SIFTDescriptor:
         return l2_normalize(torch.from_numpy(desc.astype(np.float32))).numpy()
 
 
-def make_descriptor(
-    name: str,
-    device: torch.device | str = "cpu",
+def load_descriptor(
+    name: str = "gift",
+    device: torch.device | str = "auto",
     weights: Path | None = None,
     precision: str = "auto",
 ) -> LearnedDescriptor | SIFTDescriptor:
@@ -73,14 +97,43 @@ def make_descriptor(
 
     Args:
         name: one of :data:`DESCRIPTORS`.
-        device: where learned models run.
+        device: ``auto``, ``cpu``, ``cuda`` or a torch device: where learned models run.
         weights: a weights folder with a ``manifest.json`` (default: the shipped one).
         precision: ``auto``, ``fp32`` or ``bf16`` (see giftcli/model/precision.py).
+
+    Raises:
+        ValueError: an unknown name.
+        WeightsError: the weights are missing or do not fit.
     """
+    if name not in DESCRIPTORS or (name != "sift" and name not in ARCHITECTURES):
+        raise ValueError(f"unknown descriptor {name!r}; choose from {list(DESCRIPTORS)}")
+    device = resolve_device(device) if isinstance(device, str) else device
     precision = resolve_precision(precision, device)
     if name == "sift":
         return SIFTDescriptor()
-    if name not in ARCHITECTURES:
-        raise ValueError(f"unknown descriptor {name!r}; choose from {list(DESCRIPTORS)}")
     model, digest = load_model(name, device, weights)
     return LearnedDescriptor(name, model, digest, precision)
+
+
+def load_descriptors(
+    names: list[str], device: torch.device | str, weights: Path | None, precision: str = "auto"
+) -> tuple[list[LearnedDescriptor | SIFTDescriptor], dict[str, str]]:
+    """Build the named descriptors; those whose weights cannot be loaded are set aside.
+
+    Returns:
+        ``(descriptors, unavailable)`` with ``unavailable`` mapping a name to the
+        one-line reason (logged as a warning), so that a benchmark goes on without it.
+
+    Raises:
+        ValueError: an unknown name.
+        DeviceError: a device that is not there.
+    """
+    device = resolve_device(device) if isinstance(device, str) else device
+    descriptors, unavailable = [], {}
+    for name in dict.fromkeys(names):
+        try:
+            descriptors.append(load_descriptor(name, device, weights, precision))
+        except WeightsError as e:
+            unavailable[name] = str(e)
+            logger.warning("%s: not evaluated: %s", name, e)
+    return descriptors, unavailable

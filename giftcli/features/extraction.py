@@ -1,73 +1,32 @@
-"""``gift extract``: detect and describe a folder of images into a features file."""
+"""``gift extract``: detect and describe a folder of images into a features file and/or
+a COLMAP database."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
 import torch
 
 from .. import __version__
-from ..io.hdf5 import StagedH5Writer, features_datasets
+from ..io.colmap.schema import schema_kept
+from ..io.colmap.sinks import ColmapFeatureSink
+from ..io.hdf5 import H5FeatureSink
 from ..io.images import ImageError, list_images, read_image, resize_max, resized_size
-from ..matching.pairs import valid_name
+from ..io.text_lists import valid_name
 from ..model.networks import InputTooSmallError
-from ..runtime.memory_guard import DescribeCost, available_bytes
+from ..runtime.memory_guard import GB, DescribeCost, available_bytes
 from ..runtime.progress import progress_bar
-from .descriptors import LearnedDescriptor, SIFTDescriptor
-from .detectors import DoGDetector, GridDetector, Keypoints
+from ..types import Descriptor, Detector, Features, FeatureSink
+from .descriptors import load_descriptor
+from .detectors import GridDetector, make_detector
+from .presets import PRESETS, ExtractSettings
 
 logger = logging.getLogger("giftcli")
-
-
-@dataclass
-class ImageFeatures:
-    """Features of one image in original-image pixel-centre coordinates."""
-
-    keypoints: Keypoints
-    descriptors: np.ndarray  # (N, D) float32
-    image_size: tuple[int, int]  # (W, H)
-
-
-class FeatureSink(Protocol):
-    """Where extracted features go: an HDF5 file or a COLMAP database.
-
-    A run ends with :meth:`close` when it is complete, or :meth:`abort` after an error
-    or an interrupt (which keeps what is finished and never replaces an older output
-    with a partial one).
-    """
-
-    def done_names(self) -> set[str]: ...
-    def put(self, name: str, features: ImageFeatures) -> None: ...
-    def close(self) -> None: ...
-    def abort(self) -> None: ...
-
-
-class H5FeatureSink:
-    """Features into an hloc-layout HDF5 file, crash-safe and resumable."""
-
-    def __init__(self, path: Path, attrs: dict, overwrite: bool = False) -> None:
-        self.writer = StagedH5Writer(path, attrs, overwrite=overwrite, unit="image")
-
-    def done_names(self) -> set[str]:
-        return self.writer.done_names()
-
-    def put(self, name: str, features: ImageFeatures) -> None:
-        kp = features.keypoints
-        self.writer.put(
-            name,
-            features_datasets(kp.xy, features.descriptors, kp.scores, features.image_size),
-        )
-
-    def close(self) -> None:
-        self.writer.close()
-
-    def abort(self) -> None:
-        self.writer.abort()
 
 
 class TeeSink:
@@ -79,7 +38,7 @@ class TeeSink:
     def done_names(self) -> set[str]:
         return set.intersection(*(s.done_names() for s in self.sinks))
 
-    def put(self, name: str, features: ImageFeatures) -> None:
+    def put(self, name: str, features: Features) -> None:
         for s in self.sinks:
             s.put(name, features)
 
@@ -93,11 +52,8 @@ class TeeSink:
 
 
 def describe_image(
-    image: np.ndarray,
-    detector: DoGDetector | GridDetector,
-    descriptor: LearnedDescriptor | SIFTDescriptor,
-    max_side: int | None = None,
-) -> ImageFeatures:
+    image: np.ndarray, detector: Detector, descriptor: Descriptor, max_side: int | None = None
+) -> Features:
     """Detect and describe one (H, W, 3) uint8 RGB image.
 
     Works on the image resized to ``max_side``; keypoints are mapped back to the
@@ -108,43 +64,38 @@ def describe_image(
     keypoints = detector.detect(work)
     descriptors = descriptor.describe(work, keypoints)
     xy = (keypoints.xy.astype(np.float64) + 0.5) / scale - 0.5
-    keypoints.xy = np.clip(xy, -0.5, [w - 0.5, h - 0.5]).astype(np.float32)
-    keypoints.sizes = keypoints.sizes / np.float32(scale.mean())
-    return ImageFeatures(keypoints, descriptors.astype(np.float32), (w, h))
+    xy = np.clip(xy, -0.5, [w - 0.5, h - 0.5]).astype(np.float32)
+    return Features(xy, descriptors.astype(np.float32), keypoints.scores, (w, h))
 
 
-def provenance(
-    detector: DoGDetector | GridDetector,
-    descriptor: LearnedDescriptor | SIFTDescriptor,
-    max_side: int | None,
-) -> dict:
+def provenance(detector: Detector, descriptor: Descriptor, max_side: int | None) -> dict:
     """Root attributes that say how a features file was made."""
-    return {
-        "gift_version": __version__,
-        "detector": detector.name,
-        "detector_config": json.dumps(detector.config(), sort_keys=True),
+    return {  # the descriptor first: a mismatch of it is the one to name
         "descriptor": descriptor.name,
         "descriptor_dim": int(descriptor.dim),
         "weights_sha256": descriptor.sha256,
         "precision": descriptor.precision,
+        "detector": detector.name,
+        "detector_config": json.dumps(detector.config(), sort_keys=True),
         "resize_max": int(max_side or 0),
+        "gift_version": __version__,
         "keypoint_convention": "pixel centre of the top-left pixel is (0, 0)",
     }
 
 
 @dataclass
 class ExtractReport:
-    """What one extraction run did."""
+    """What one extraction run did, and the outputs it wrote."""
 
     done: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     empty: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
+    output: Path | None = None
+    database: Path | None = None
 
 
-def describe_cost(
-    detector: DoGDetector | GridDetector, descriptor: LearnedDescriptor | SIFTDescriptor
-) -> DescribeCost:
+def describe_cost(detector: Detector, descriptor: Descriptor) -> DescribeCost:
     """The memory one image's extraction takes with these (:mod:`giftcli.runtime.memory_guard`)."""
     if isinstance(detector, GridDetector):
         return DescribeCost(descriptor.name, keypoints_per_megapixel=1e6 / detector.step**2)
@@ -154,17 +105,11 @@ def describe_cost(
     return DescribeCost(descriptor.name, keypoints_per_megapixel=1e6 / 64)
 
 
-def _describe_device(descriptor: LearnedDescriptor | SIFTDescriptor) -> torch.device:
-    if isinstance(descriptor, LearnedDescriptor):
-        return next(descriptor.model.parameters()).device
-    return torch.device("cpu")
-
-
 def extract_features(
     image_dir: Path,
     sink: FeatureSink,
-    detector: DoGDetector | GridDetector,
-    descriptor: LearnedDescriptor | SIFTDescriptor,
+    detector: Detector,
+    descriptor: Descriptor,
     max_side: int | None = None,
     image_list: Path | None = None,
     progress: bool = False,
@@ -177,9 +122,9 @@ def extract_features(
     cannot be read, a name with whitespace (pairs files cannot hold it), an image
     whose description would need more than ``memory_budget`` bytes (default: the
     memory available at the start, when describing on the CPU; see
-    :mod:`giftcli.runtime.memory_guard`) or more GPU memory than there is. An image without
-    keypoints is stored with empty arrays and listed in ``empty``. After an error or
-    an interrupt the sink is aborted (:meth:`FeatureSink.abort`), not closed.
+    :mod:`giftcli.runtime.memory_guard`) or more GPU memory than there is. An image
+    without keypoints is stored with empty arrays and listed in ``empty``. After an
+    error or an interrupt the sink is aborted (:meth:`FeatureSink.abort`), not closed.
 
     Raises:
         ImageError: ``image_dir`` holds no images (or the list names missing ones).
@@ -197,7 +142,7 @@ def extract_features(
             logger.info(
                 "%d of %d images already done, skipping them", len(report.skipped), len(names)
             )
-        if memory_budget is None and _describe_device(descriptor).type == "cpu":
+        if memory_budget is None and descriptor.device.type == "cpu":
             memory_budget = available_bytes()
         cost = describe_cost(detector, descriptor)
         with progress_bar(todo, "extract", progress) as bar:
@@ -236,4 +181,75 @@ def extract_features(
         sink.abort()
         raise
     sink.close()
+    return report
+
+
+def extract(
+    image_dir: Path,
+    output: Path | None = None,
+    settings: ExtractSettings | str = "gift-dog-4k",
+    *,
+    colmap_db: Path | None = None,
+    colmap_schema: int | None = None,
+    image_list: Path | None = None,
+    weights: Path | None = None,
+    device: torch.device | str = "auto",
+    precision: str = "auto",
+    max_memory_gb: float | None = None,
+    overwrite: bool = False,
+    progress: bool = False,
+) -> ExtractReport:
+    """Extract the features of a folder of images into a features file (``output``),
+    a COLMAP database (``colmap_db``), or both; a rerun resumes.
+
+    Args:
+        image_dir: the images (searched recursively), or those of ``image_list``.
+        output: the features file (hloc layout).
+        settings: an :class:`ExtractSettings` or the name of one of :data:`PRESETS`.
+        colmap_db, colmap_schema: the database and, for a new one, its schema (3 or 4).
+        weights: a weights folder with a ``manifest.json`` (default: the shipped one).
+        device, precision: where and in which precision learned descriptors run.
+        max_memory_gb: refuse images whose description would need more (CPU only).
+        overwrite: recompute every image and replace the outputs.
+
+    Returns:
+        The report, with the outputs it wrote (``output``, ``database``). Images that
+        failed are listed in ``failed``; the others are done.
+
+    Raises:
+        ValueError: no output, or an unknown preset, descriptor or detector.
+        GiftError: unusable input or outputs (the message names the file).
+    """
+    if output is None and colmap_db is None:
+        raise ValueError("give an output: a features file and/or a COLMAP database")
+    if isinstance(settings, str):
+        if settings not in PRESETS:
+            raise ValueError(f"unknown preset {settings!r}; choose from {sorted(PRESETS)}")
+        settings = PRESETS[settings]
+    descriptor = load_descriptor(settings.descriptor, device, weights, precision)
+    detector = make_detector(
+        settings.detector,
+        max_keypoints=settings.max_keypoints,
+        grid_step=settings.grid_step,
+        one_per_location=not descriptor.uses_orientation,
+    )
+    attrs = provenance(detector, descriptor, settings.resize_max)
+    with contextlib.ExitStack() as stack:
+        with contextlib.ExitStack() as opened:  # a sink that fails to open aborts those before
+            sinks: list[FeatureSink] = []
+            if output is not None:
+                sinks.append(H5FeatureSink(output, attrs, overwrite=overwrite))
+                opened.callback(sinks[-1].abort)
+            if colmap_db is not None:
+                schema = stack.enter_context(schema_kept(colmap_db, colmap_schema, overwrite))
+                sinks.append(
+                    ColmapFeatureSink(colmap_db, image_dir, attrs, overwrite, schema=schema)
+                )
+            opened.pop_all()
+        sink = sinks[0] if len(sinks) == 1 else TeeSink(sinks)
+        budget = None if max_memory_gb is None else int(max_memory_gb * GB)
+        report = extract_features(
+            image_dir, sink, detector, descriptor, settings.resize_max, image_list, progress, budget
+        )
+    report.output, report.database = output, colmap_db
     return report

@@ -8,7 +8,9 @@ from pathlib import Path, PurePosixPath
 import cv2
 import numpy as np
 
+from ..runtime.atomic import atomic_write_bytes
 from ..runtime.errors import GiftError
+from .text_lists import read_lines
 
 IMAGE_EXTENSIONS = (
     ".jpg",
@@ -30,16 +32,12 @@ class ImageError(GiftError, ValueError):
 
 
 def read_name_list(path: Path) -> list[str]:
-    """The names listed in a text file: one per line, blank lines and ``#`` comments skipped.
+    """The names listed in a text file, one per line (:mod:`giftcli.io.text_lists`).
 
     Raises:
         ImageError: the file is not UTF-8 text.
     """
-    try:
-        lines = Path(path).read_text().splitlines()
-    except UnicodeDecodeError:
-        raise ImageError(f"{path}: not a text list of image names (not UTF-8)") from None
-    return [ln.strip() for ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
+    return [line for _, line in read_lines(path, "list of image names", ImageError)]
 
 
 def read_image_list(path: Path) -> list[str]:
@@ -225,6 +223,23 @@ def resized_size(width: int, height: int, max_side: int | None) -> tuple[int, in
         return width, height
     ratio = max_side / max(width, height)
     return max(1, round(width * ratio)), max(1, round(height * ratio))
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    """An (H, W, 3) uint8 RGB image as PNG bytes.
+
+    Raises:
+        ValueError: OpenCV could not encode it.
+    """
+    ok, data = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError("OpenCV could not encode the picture as PNG")
+    return data.tobytes()
+
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    """Write an (H, W, 3) uint8 RGB image as PNG, atomically."""
+    atomic_write_bytes(Path(path), encode_png(image))
 
 
 def to_gray(image: np.ndarray) -> np.ndarray:

@@ -1,14 +1,16 @@
-"""Mutual nearest-neighbour matching of descriptors on L2 distance, in bounded memory.
+"""Nearest neighbours of descriptors on L2 distance, in bounded memory: the mutual-NN
+matcher and the one-way nearest neighbour of PCK.
 
 The distance matrix is never held whole: it is computed in blocks of rows of at most
-:data:`BLOCK_ELEMENTS` entries, keeping per row the two smallest distances (for the
-ratio test) and per column a running minimum (for the mutual check). Memory is
-therefore O(block + N0 + N1), whatever the number of keypoints.
+:data:`BLOCK_ELEMENTS` entries (:func:`distance_blocks`); the matcher keeps per row the
+two smallest distances (for the ratio test) and per column a running minimum (for the
+mutual check). Memory is therefore O(block + N0 + N1), whatever the number of keypoints.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +35,35 @@ class MatchConfig:
 
     def to_json(self) -> str:
         return json.dumps({"ratio": self.ratio, "max_distance": self.max_distance}, sort_keys=True)
+
+
+def distance_blocks(
+    d0: torch.Tensor, d1: torch.Tensor, block_elements: int = BLOCK_ELEMENTS
+) -> Iterator[tuple[int, torch.Tensor]]:
+    """``(start, block)``: the squared L2 distances of rows ``start ..`` of ``d0`` (N0, D)
+    to every row of ``d1`` (N1 > 0, D), at most ``block_elements`` entries at a time."""
+    sq1 = (d1 * d1).sum(1)
+    rows = max(1, block_elements // len(d1))
+    for start in range(0, len(d0), rows):
+        block = d0[start : start + rows]
+        dist2 = (block * block).sum(1, keepdim=True) + sq1[None] - 2.0 * block @ d1.T
+        yield start, dist2.clamp_(min=0.0)
+
+
+@torch.no_grad()
+def nearest_neighbours(
+    descriptors0: np.ndarray | torch.Tensor,
+    descriptors1: np.ndarray | torch.Tensor,
+    block_elements: int = BLOCK_ELEMENTS,
+) -> np.ndarray:
+    """(N0,) int64 index of each row of ``descriptors0``'s L2 nearest row in
+    ``descriptors1`` (N1 > 0), one way (no mutual check)."""
+    d0 = torch.as_tensor(descriptors0).to(torch.float32)
+    d1 = torch.as_tensor(descriptors1).to(torch.float32)
+    out = torch.empty(len(d0), dtype=torch.long)
+    for start, dist2 in distance_blocks(d0, d1, block_elements):
+        out[start : start + len(dist2)] = dist2.argmin(1)
+    return out.numpy()
 
 
 @torch.no_grad()
@@ -77,19 +108,13 @@ def mutual_nn_match(
     if n0 == 0 or n1 == 0:
         return matches0, scores0
 
-    sq1 = (d1 * d1).sum(1)
     nn01 = torch.empty(n0, dtype=torch.long, device=d0.device)
     best01 = torch.empty(n0, device=d0.device)
     second01 = torch.full((n0,), float("inf"), device=d0.device)
     best10 = torch.full((n1,), float("inf"), device=d0.device)
     nn10 = torch.zeros(n1, dtype=torch.long, device=d0.device)
-    rows = max(1, block_elements // n1)
-    for start in range(0, n0, rows):
-        block = d0[start : start + rows]
-        dist2 = ((block * block).sum(1, keepdim=True) + sq1[None] - 2.0 * block @ d1.T).clamp_(
-            min=0.0
-        )
-        stop = start + len(block)
+    for start, dist2 in distance_blocks(d0, d1, block_elements):
+        stop = start + len(dist2)
         values, index = dist2.topk(min(2, n1), dim=1, largest=False)
         nn01[start:stop] = index[:, 0]
         best01[start:stop] = values[:, 0]

@@ -11,12 +11,12 @@ from pathlib import Path
 
 import h5py
 
-from ..io.hdf5 import list_h5_names
 from ..io.images import list_images, read_image_list
+from ..io.staged_h5 import list_h5_names
+from ..io.text_lists import read_lines, valid_name
 from ..runtime.atomic import atomic_write_text
 from ..runtime.errors import GiftError
-
-Pair = tuple[str, str]
+from ..types import Pair
 
 
 class PairsError(GiftError, ValueError):
@@ -65,11 +65,6 @@ def read_image_names(source: Path) -> list[str]:
     return names
 
 
-def valid_name(name: str) -> bool:
-    """Whether a pairs file can hold the image name (not empty, no whitespace)."""
-    return bool(name) and not any(c.isspace() for c in name)
-
-
 def _check_names(pairs: list[Pair], where: str) -> None:
     for n0, n1 in pairs:
         for n in (n0, n1):
@@ -107,16 +102,8 @@ def read_pairs(path: Path) -> list[Pair]:
         PairsError: a line that is not two names (file and line number in the message),
             or a file without any pair of two different images.
     """
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except UnicodeDecodeError:
-        raise PairsError(f"{path}: not a text pairs file (not UTF-8)") from None
     pairs = []
-    for number, line in enumerate(text.splitlines(), start=1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
+    for number, line in read_lines(path, "pairs file", PairsError):
         fields = line.split()
         if len(fields) != 2:
             raise PairsError(
@@ -129,3 +116,21 @@ def read_pairs(path: Path) -> list[Pair]:
     if not pairs:
         raise PairsError(f"{path}: only self-pairs (an image with itself): nothing to match")
     return pairs
+
+
+def make_pairs(source: Path, output: Path, *, sequential: int | None = None) -> list[Pair]:
+    """Write the pairs file of ``gift pairs``: every pair of the images of ``source``, or
+    each image with the next ``sequential`` ones (video); returns the pairs written.
+
+    Args:
+        source: a folder of images, a features file or a text list of image names
+            (:func:`read_image_names`; its order is the order ``sequential`` follows).
+
+    Raises:
+        PairsError, ImageError, H5FileError: an unusable source, or names a pairs file
+            cannot hold.
+    """
+    names = read_image_names(source)
+    pairs = pairs_sequential(names, sequential) if sequential else pairs_exhaustive(names)
+    write_pairs(output, pairs)
+    return dedup_pairs(pairs)

@@ -57,6 +57,13 @@ class GroupGrid:
         return tuple(self.scale_step**i for i in range(self.num_scales))
 
     @property
+    def rotation_step(self) -> float:
+        """Degrees from one rotation of the grid to the next (360 for a single one)."""
+        if len(self.rotations_deg) < 2:
+            return 360.0
+        return float(self.rotations_deg[1] - self.rotations_deg[0])
+
+    @property
     def num_rotations(self) -> int:
         return len(self.rotations_deg)
 

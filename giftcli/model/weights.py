@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import logging
 import os
 from pathlib import Path
 
@@ -37,6 +38,8 @@ ARCHITECTURES: dict[str, ModelSettings] = {
 """The architecture of each learned descriptor name."""
 
 WEIGHTS_ENV = "GIFT_WEIGHTS_DIR"
+
+logger = logging.getLogger("giftcli")
 
 
 class WeightsError(GiftError, RuntimeError):
@@ -67,6 +70,23 @@ def read_manifest(directory: Path | None = None) -> dict:
         return json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise WeightsError(f"{path}: not valid JSON ({e})") from e
+
+
+def settings_differences(expected: ModelSettings, found: ModelSettings) -> list[str]:
+    """``key=found (not expected)`` for every setting of ``found`` that differs."""
+    want, got = _flat(expected.to_dict()), _flat(found.to_dict())
+    return [
+        f"{k}={got.get(k)!r} (not {want.get(k)!r})"
+        for k in sorted(want.keys() | got.keys())
+        if want.get(k) != got.get(k)
+    ]
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
 
 
 def _train_hint(name: str) -> str:
@@ -104,6 +124,15 @@ def load_model(
             f"{path}: sha256 {digest} does not match the manifest's {entry['sha256']}"
         )
     settings = ModelSettings.from_dict(entry["settings"])
+    differences = settings_differences(ARCHITECTURES[name], settings)
+    if differences:
+        logger.warning(
+            "%s: %s was trained with other settings than its architecture (%s); "
+            "built as the manifest says",
+            directory / "manifest.json",
+            name,
+            ", ".join(differences),
+        )
     model = build_model(settings)
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)

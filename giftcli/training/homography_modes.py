@@ -68,7 +68,7 @@ def _rotate(points: np.ndarray, angle_deg: float, centre: np.ndarray) -> np.ndar
     return (points - centre) @ r.T + centre
 
 
-def sample_homography(
+def sample_motion(
     width: int, height: int, rng: np.random.Generator, modes: tuple[MotionMode, ...] = AUTHORS_MODES
 ) -> tuple[np.ndarray, str]:
     """Draw a mode and a homography for a ``width`` x ``height`` image.

@@ -16,7 +16,8 @@ import numpy as np
 
 from ..data.synthetic_views import project_points, truncated_normal, warp_homography
 from ..io.images import read_image, resize_max, to_gray
-from .homography_modes import AUTHORS_MODES, MotionMode, local_scale_rotation, sample_homography
+from ..model.group_sampling import GroupGrid
+from .homography_modes import AUTHORS_MODES, MotionMode, local_scale_rotation, sample_motion
 from .photometric import augment
 
 
@@ -155,15 +156,15 @@ def _harris_points(
 
 
 def make_sample(
-    pool: ImagePool, index: int, cfg: SampleConfig, rng: np.random.Generator, grid_scales: float
+    pool: ImagePool, index: int, cfg: SampleConfig, rng: np.random.Generator, grid: GroupGrid
 ) -> TrainingSample | None:
     """Build the sample of image ``index``; ``None`` when no point lands in image 1.
 
-    ``grid_scales`` is the group grid's scale step, used to turn the local scale of
-    H into integer scale offsets (``round(log(scale) / log(step))``).
+    The local scale and rotation of H become integer offsets on the group ``grid``
+    (``round(log(scale) / log(scale_step))``, ``round(angle / rotation_step)``).
     """
     img0 = _crop_resize(pool.images[index], cfg, rng)
-    H, _ = sample_homography(cfg.width, cfg.height, rng, cfg.modes)
+    H, _ = sample_motion(cfg.width, cfg.height, rng, cfg.modes)
     other = (index + 1 + int(rng.integers(0, len(pool) - 1))) % len(pool)
     background = _crop_resize(pool.images[other], cfg, rng)
     img1 = warp_homography(img0, H, (cfg.width, cfg.height), background)
@@ -173,8 +174,8 @@ def make_sample(
     points1 = project_points(H, points0)
     points1 = points1 + truncated_normal(rng, 0.0, cfg.label_noise_px / 2, points1.shape)
     scale, angle = local_scale_rotation(H, points0)
-    scale_offset = np.rint(np.log(scale) / np.log(grid_scales)).astype(np.int64)
-    rotation_offset = np.rint(angle / 45.0).astype(np.int64)
+    scale_offset = np.rint(np.log(scale) / np.log(grid.scale_step)).astype(np.int64)
+    rotation_offset = np.rint(angle / grid.rotation_step).astype(np.int64)
     step = cfg.grid_interval
     ox, oy = rng.uniform(0, step, 2)
     xs = np.arange(ox, cfg.width, step)

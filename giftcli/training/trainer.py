@@ -26,35 +26,26 @@ import numpy as np
 import torch
 
 from ..model.descriptor_models import (
-    GIFTModel,
     VCNNModel,
     build_model,
-    cnn_descriptors,
     describe_with_cnn,
 )
-from ..model.group_features import group_features_from_warps
-from ..model.group_sampling import GIFT_GRID, GroupGrid, warp_group
-from ..model.networks import VanillaCNN
+from ..model.group_sampling import GIFT_GRID
 from ..model.precision import DTYPES
 from ..model.weights import ARCHITECTURES, register_weights, save_torch_atomic
 from ..runtime.atomic import atomic_write_text
 from ..runtime.progress import progress_bar
-from .samples import ImagePool, SampleConfig, TrainingSample, make_sample, simulate_detections
+from .loss_terms import stage1_terms, stage2_terms, vcnn_terms
+from .samples import ImagePool, SampleConfig, make_sample
 from .schedule import exclusion_radius, learning_rate
 from .triplet_loss import (
     MARGIN,
-    exclusion_mask,
-    mine_violator,
-    squared_distances,
     triplet_loss,
 )
 
 logger = logging.getLogger("giftcli")
 
 STAGE_IDS = {"stage1": 1, "stage2": 2, "vcnn": 3}
-
-Mining = tuple[float, str, torch.Generator]
-"""(margin, rule, generator) of the negative mining, see :func:`mine_violator`."""
 
 
 @dataclass
@@ -82,118 +73,6 @@ class TrainConfig:
         d = asdict(self)
         d["sample"]["modes"] = {m["name"]: m["probability"] for m in d["sample"]["modes"]}
         return d
-
-
-def _match_cells(sample: TrainingSample, device: torch.device) -> torch.Tensor:
-    origin = sample.grid1[0]
-    cells = (sample.points1 - origin) / sample.grid_step
-    return torch.as_tensor(cells, dtype=torch.float32, device=device)
-
-
-def _stage1_terms(
-    extractor: VanillaCNN,
-    sample: TrainingSample,
-    grid: GroupGrid,
-    radius: float,
-    mining: Mining,
-    device: torch.device,
-    dtype: torch.dtype,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Triplet terms on raw group features, every group element aligned by the offsets."""
-    n = len(sample.points0)
-    warps0 = warp_group(sample.image0, sample.points0, grid)
-    g0 = group_features_from_warps(extractor, warps0, device, dtype=dtype)
-    points1 = np.concatenate([sample.points1, sample.grid1])
-    warps1 = warp_group(sample.image1, points1, grid)
-    g1 = group_features_from_warps(extractor, warps1, device, dtype=dtype)
-    anchors_src, positives, candidates = g0.permute(0, 2, 3, 1), g1[:n], g1[n:]
-    positives = positives.permute(0, 2, 3, 1)  # (N, S, R, C)
-    candidates = candidates.permute(0, 2, 3, 1)  # (G, S, R, C)
-    ns, nr = grid.num_scales, grid.num_rotations
-    ds = torch.as_tensor(sample.scale_offset, device=device)[:, None, None]
-    dr = torch.as_tensor(sample.rotation_offset, device=device)[:, None, None]
-    s_src = torch.arange(ns, device=device)[None, :, None] + ds
-    r_src = torch.arange(nr, device=device)[None, None, :] + dr
-    valid = (s_src >= 0) & (s_src < ns)
-    if grid.cyclic:
-        r_src = r_src % nr
-    else:
-        valid = valid & (r_src >= 0) & (r_src < nr)
-    idx = torch.arange(n, device=device)[:, None, None]
-    anchors = anchors_src[idx, s_src.clamp(0, ns - 1), r_src.clamp(0, nr - 1)]  # (N, S, R, C)
-    excluded = exclusion_mask(_match_cells(sample, device), sample.grid_shape, radius)
-    d_pos2_all = (anchors - positives).pow(2).sum(-1)  # (N, S, R)
-    pos_terms, neg_terms, actives = [], [], []
-    for s in range(ns):
-        for r in range(nr):
-            a, cand = anchors[:, s, r], candidates[:, s, r]
-            d_pos2 = d_pos2_all[:, s, r]
-            with torch.no_grad():
-                d_neg2 = squared_distances(a, cand)
-            sel, active = mine_violator(d_pos2.detach(), d_neg2, excluded, *mining)
-            pos_terms.append(d_pos2)
-            neg_terms.append((a - cand[sel]).pow(2).sum(-1))
-            actives.append(active & valid[:, s, r])
-    return torch.cat(pos_terms), torch.cat(neg_terms), torch.cat(actives)
-
-
-def _descriptor_terms(
-    e0: torch.Tensor,
-    e1: torch.Tensor,
-    cand: torch.Tensor,
-    embed_selected,
-    sample: TrainingSample,
-    radius: float,
-    mining: Mining,
-    device: torch.device,
-):
-    """Triplet terms on descriptors; ``embed_selected(index)`` gives negatives with grad."""
-    d_pos2 = (e0 - e1).pow(2).sum(-1)
-    excluded = exclusion_mask(_match_cells(sample, device), sample.grid_shape, radius)
-    d_neg2 = squared_distances(e0.detach(), cand)
-    sel, active = mine_violator(d_pos2.detach(), d_neg2, excluded, *mining)
-    neg = embed_selected(sel)
-    return d_pos2, (e0 - neg).pow(2).sum(-1), active
-
-
-def _stage2_terms(
-    model: GIFTModel,
-    sample: TrainingSample,
-    radius,
-    mining,
-    side_rng: np.random.Generator,
-    config: SampleConfig,
-    device,
-    dtype,
-):
-    """Descriptor triplet terms; ``detector`` windows are placed by simulated detections."""
-    n = len(sample.points0)
-    sizes0 = angles0 = sizes1 = angles1 = None
-    if model.settings.window.mode == "detector":
-        det = simulate_detections(sample, config, side_rng)
-        sizes0, angles0, sizes1, angles1 = det.sizes0, det.angles0, det.sizes1, det.angles1
-    points1 = np.concatenate([sample.points1, sample.grid1])
-    g0 = model.window_features(sample.image0, sample.points0, sizes0, angles0, dtype=dtype)
-    g1 = model.window_features(sample.image1, points1, sizes1, angles1, dtype=dtype)
-    g0, g1 = g0.to(dtype), g1.to(dtype)
-    with torch.no_grad():
-        cand = model.embedder(g1[n:])
-    e0, e1 = model.embedder(g0), model.embedder(g1[:n])
-    return _descriptor_terms(
-        e0, e1, cand, lambda sel: model.embedder(g1[n:][sel]), sample, radius, mining, device
-    )
-
-
-def _vcnn_terms(model: VCNNModel, sample: TrainingSample, radius, mining, device, dtype):
-    n = len(sample.points0)
-    e0 = cnn_descriptors(model.extractor, sample.image0, sample.points0, dtype)
-    both = cnn_descriptors(
-        model.extractor, sample.image1, np.concatenate([sample.points1, sample.grid1]), dtype
-    )
-    e1, cand = both[:n], both[n:]
-    return _descriptor_terms(
-        e0, e1, cand.detach(), lambda sel: cand[sel], sample, radius, mining, device
-    )
 
 
 class _StageDescriptor:
@@ -324,7 +203,6 @@ class Trainer:
             return best
         if self.pool is None:
             self.pool = ImagePool(self.image_paths, cfg.pool_max_side)
-        grid_step = GIFT_GRID.scale_step
         stage_id = STAGE_IDS[stage]
         t_last = time.time()
         with progress_bar(range(start, steps), stage, self.progress) as bar:
@@ -340,7 +218,7 @@ class Trainer:
                     sample = None
                     while sample is None:
                         index = int(rng.integers(len(self.pool)))
-                        sample = make_sample(self.pool, index, cfg.sample, rng, grid_step)
+                        sample = make_sample(self.pool, index, cfg.sample, rng, GIFT_GRID)
                     mining_rng = torch.Generator().manual_seed(int(rng.integers(2**62)))
                     side_rng = np.random.default_rng([cfg.seed, stage_id, step, b, 1])
                     mining = (cfg.margin, cfg.mining, mining_rng)
@@ -423,7 +301,7 @@ class Trainer:
                 model,
                 model.parameters(),
                 steps,
-                lambda s, r, m, _: _vcnn_terms(model, s, r, m, self.device, dtype),
+                lambda s, r, m, _: vcnn_terms(model, s, r, m, self.device, dtype),
                 lambda img, kp: describe_with_cnn(model.extractor, img, kp.xy, dtype),
                 resume,
             )
@@ -439,7 +317,7 @@ class Trainer:
                     model.extractor,
                     model.extractor.parameters(),
                     cfg.stage1_steps,
-                    lambda s, r, m, _: _stage1_terms(
+                    lambda s, r, m, _: stage1_terms(
                         model.extractor, s, GIFT_GRID, r, m, self.device, dtype
                     ),
                     lambda img, kp: describe_with_cnn(model.extractor, img, kp.xy, dtype),
@@ -455,7 +333,7 @@ class Trainer:
                 model.embedder,
                 model.embedder.parameters(),
                 cfg.stage2_steps,
-                lambda s, r, m, side: _stage2_terms(
+                lambda s, r, m, side: stage2_terms(
                     model, s, r, m, side, cfg.sample, self.device, dtype
                 ),
                 lambda img, kp: model.describe(img, kp.xy, kp.sizes, kp.angles, dtype=dtype),

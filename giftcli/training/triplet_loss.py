@@ -8,7 +8,9 @@ order*, as the reference CUDA kernel does (``"last"``), or a uniformly random on
 after a homography are mostly background fill, and on our short CPU runs it made the
 group CNNs worse than untrained ones, see docs/model.md). Unlike the reference, an
 anchor with no violator is simply inactive (the reference fell back to cell 0, which
-could be a near-positive). The loss is averaged over active triplets only.
+could be a near-positive). The loss sums the active triplets' terms and divides by the
+number of non-zero terms plus one (the reference's normalisation, which stays finite
+when no term is non-zero).
 """
 
 from __future__ import annotations

@@ -16,7 +16,6 @@ from __future__ import annotations
 import errno
 import logging
 import sys
-from pathlib import Path
 from typing import NoReturn
 
 import click
@@ -84,53 +83,3 @@ def fail(message: str) -> NoReturn:
 def usage_error(message: str) -> NoReturn:
     """Stop the command for options that do not fit together (exit status 2)."""
     raise click.UsageError(message)
-
-
-quiet_option = click.option("-q", "--quiet", is_flag=True, help="no progress bar, warnings only")
-device_option = click.option(
-    "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True
-)
-precision_option = click.option(
-    "--precision",
-    type=click.Choice(["auto", "fp32", "bf16"]),
-    default="auto",
-    show_default=True,
-    help="network compute precision; auto: bf16 where the CPU (AMX-BF16, AVX-512 BF16) or "
-    "GPU runs it natively, else fp32. Descriptors are float32 either way",
-)
-colmap_schema_option = click.option(
-    "--colmap-schema",
-    type=click.Choice(["3", "4"]),
-    callback=lambda _ctx, _param, value: None if value is None else int(value),
-    help="COLMAP database tables: 3 = COLMAP 3.x's, read by COLMAP 3.x (what distributions "
-    "ship) and by pycolmap 4.x; 4 = pycolmap 4.x's (rigs, frames), which COLMAP 3.x cannot "
-    "open. Default: 3 for a new database; an existing one keeps its own",
-)
-
-
-def load_descriptors(
-    names: list[str], device: str, weights: Path | None, precision: str = "auto"
-) -> tuple[list, dict[str, str]]:
-    """Build the named descriptors; those whose weights cannot be loaded are set aside.
-
-    Returns:
-        ``(descriptors, unavailable)`` with ``unavailable`` mapping a name to the
-        one-line reason (logged as a warning), so that a benchmark goes on without it.
-
-    Raises:
-        ValueError: an unknown name.
-        DeviceError: a device that is not there.
-    """
-    from ..features.descriptors import make_descriptor
-    from ..model.weights import WeightsError
-    from ..runtime.devices import resolve_device
-
-    resolved = resolve_device(device)
-    descriptors, unavailable = [], {}
-    for name in dict.fromkeys(names):
-        try:
-            descriptors.append(make_descriptor(name, resolved, weights, precision))
-        except WeightsError as e:
-            unavailable[name] = str(e)
-            logger.warning("%s: not evaluated: %s", name, e)
-    return descriptors, unavailable

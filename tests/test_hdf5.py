@@ -8,17 +8,10 @@ import h5py
 import numpy as np
 import pytest
 
-from giftcli.io import hdf5
-from giftcli.io.hdf5 import (
-    OutputMismatchError,
-    StagedH5Writer,
-    features_datasets,
-    list_h5_names,
-    names_to_pair,
-    read_attrs,
-    read_features,
-    read_matches,
-)
+from giftcli.io import staged_h5
+from giftcli.io.hdf5 import features_datasets, names_to_pair, read_features, read_matches
+from giftcli.io.staged_h5 import OutputMismatchError, StagedH5Writer, list_h5_names, read_attrs
+from giftcli.types import Features
 
 ATTRS = {"gift_version": "0.1.0", "descriptor": "gift", "weights_sha256": "abc", "resize_max": 640}
 
@@ -26,7 +19,9 @@ ATTRS = {"gift_version": "0.1.0", "descriptor": "gift", "weights_sha256": "abc",
 def fake_features(n: int, dim: int = 128, seed: int = 0) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     desc = rng.normal(size=(n, dim)).astype(np.float32)
-    return features_datasets(rng.uniform(0, 100, (n, 2)), desc, rng.uniform(size=n), (640, 480))
+    return features_datasets(
+        Features(rng.uniform(0, 100, (n, 2)), desc, rng.uniform(size=n), (640, 480))
+    )
 
 
 def write(path, items: dict[str, dict], attrs=ATTRS, **kwargs) -> None:
@@ -98,7 +93,7 @@ def test_torn_staging_write_is_ignored(tmp_path, monkeypatch):
         file.write(b"PK\x03\x04 half a zip")
         raise OSError("killed")
 
-    monkeypatch.setattr(hdf5.np, "savez", killed_savez)
+    monkeypatch.setattr(staged_h5.np, "savez", killed_savez)
     with pytest.raises(OSError, match="killed"):
         writer.put("b.jpg", fake_features(3))
     monkeypatch.undo()
@@ -155,7 +150,7 @@ def test_failed_commit_keeps_the_old_output(tmp_path, monkeypatch):
     def crash(src, dst):
         raise OSError("killed")
 
-    monkeypatch.setattr(hdf5.os, "replace", crash)
+    monkeypatch.setattr(staged_h5.os, "replace", crash)
     with pytest.raises(OSError, match="killed"):
         writer.commit()
     monkeypatch.undo()

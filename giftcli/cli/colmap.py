@@ -1,0 +1,162 @@
+"""``gift import-colmap`` and ``gift reconstruct``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from ..io.colmap.cameras import CAMERA_MODELS, DEFAULT_CAMERA_MODEL
+from .options import (
+    colmap_logging,
+    colmap_schema_option,
+    existing_dir,
+    existing_file,
+    output_dir,
+    output_file,
+    overwrite_option,
+    quiet_option,
+    verify_error_option,
+)
+from .policy import logger, setup_logging, usage_error
+
+
+@click.command("import-colmap")
+@click.argument("features", type=existing_file)
+@click.argument("matches", type=existing_file)
+@click.option("--database", type=output_file, required=True, help="COLMAP database to create")
+@click.option("--image-dir", type=existing_dir, help="the images (EXIF focal lengths, colours)")
+@click.option(
+    "--pairs", "pairs_path", type=existing_file, help="import these pairs (default: all matched)"
+)
+@click.option(
+    "--camera-model",
+    type=click.Choice(CAMERA_MODELS),
+    default=DEFAULT_CAMERA_MODEL,
+    show_default=True,
+)
+@click.option("--single-camera", is_flag=True, help="one camera shared by all images")
+@click.option(
+    "--intrinsics",
+    type=existing_file,
+    help="known cameras, lines 'NAME MODEL WIDTH HEIGHT PARAMS...' (hloc's format)",
+)
+@verify_error_option
+@click.option(
+    "--min-inliers",
+    type=click.IntRange(min=5),
+    default=15,
+    show_default=True,
+    help="fewest verified matches for a pair to count",
+)
+@click.option(
+    "--reconstruct",
+    "reconstruct_to",
+    type=output_dir,
+    help="then run incremental mapping and write the model to this folder",
+)
+@colmap_schema_option
+@overwrite_option
+@quiet_option
+def import_colmap(
+    features: Path,
+    matches: Path,
+    database: Path,
+    image_dir: Path | None,
+    pairs_path: Path | None,
+    camera_model: str,
+    single_camera: bool,
+    intrinsics: Path | None,
+    verify_max_error: float,
+    min_inliers: int,
+    reconstruct_to: Path | None,
+    colmap_schema: int | None,
+    overwrite: bool,
+    quiet: bool,
+) -> None:
+    """Write FEATURES and MATCHES into a new COLMAP database and verify the pairs."""
+    from ..io.colmap.importer import import_colmap as run_import
+    from ..io.colmap.verification import VerificationOptions
+
+    setup_logging(quiet)
+    if reconstruct_to is not None and image_dir is None:
+        usage_error("--reconstruct needs --image-dir")
+    colmap_logging(quiet)
+    report = run_import(
+        features,
+        matches,
+        database,
+        image_dir,
+        camera_model=camera_model,
+        single_camera=single_camera,
+        intrinsics=intrinsics,
+        pairs=pairs_path,
+        verification=VerificationOptions(verify_max_error, min_inliers),
+        overwrite=overwrite,
+        schema=colmap_schema,
+    )
+    logger.info(
+        "%s: %d images, %d matched pairs (%d matches), %d verified pairs (%d inliers)",
+        report.database,
+        report.num_images,
+        report.num_pairs,
+        report.num_matches,
+        report.num_verified_pairs,
+        report.num_inlier_matches,
+    )
+    if reconstruct_to is not None:
+        _reconstruct(database, image_dir, reconstruct_to, overwrite=overwrite)
+
+
+def _reconstruct(database: Path, image_dir: Path, output: Path, **options: object) -> None:
+    from ..sfm.reconstruction import reconstruct as run_mapping
+
+    report = run_mapping(database, image_dir, output, **options)
+    logger.info(
+        "model in %s: %d of %d images registered, %d points, mean reprojection error %.2f px",
+        report.output,
+        report.num_registered,
+        report.num_images,
+        report.num_points3D,
+        report.mean_reprojection_error,
+    )
+    if report.unregistered:
+        logger.warning("not registered: %s", ", ".join(report.unregistered))
+
+
+@click.command()
+@click.argument("database", type=existing_file)
+@click.option("--image-dir", type=existing_dir, required=True, help="the images")
+@click.option("-o", "--output", type=output_dir, required=True, help="folder for the model")
+@click.option("--min-model-size", type=click.IntRange(min=2), default=3, show_default=True)
+@click.option(
+    "--refine-intrinsics/--fixed-intrinsics",
+    default=True,
+    show_default=True,
+    help="let bundle adjustment refine focal length and distortion",
+)
+@click.option("--text", is_flag=True, help="write the model as .txt instead of .bin")
+@overwrite_option
+@quiet_option
+def reconstruct(
+    database: Path,
+    image_dir: Path,
+    output: Path,
+    min_model_size: int,
+    refine_intrinsics: bool,
+    text: bool,
+    overwrite: bool,
+    quiet: bool,
+) -> None:
+    """Incremental mapping (COLMAP) on DATABASE; writes the largest model."""
+    setup_logging(quiet)
+    colmap_logging(quiet)
+    _reconstruct(
+        database,
+        image_dir,
+        output,
+        min_model_size=min_model_size,
+        refine_intrinsics=refine_intrinsics,
+        text=text,
+        overwrite=overwrite,
+    )

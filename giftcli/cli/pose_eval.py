@@ -1,0 +1,135 @@
+"""``gift pose-eval``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from ..sfm.relative_pose import DEFAULT_THRESHOLD_PX, ESTIMATORS
+from .options import (
+    colmap_logging,
+    descriptor_choice,
+    detector_option,
+    device_option,
+    existing_dir,
+    existing_file,
+    max_distance_option,
+    output_dir,
+    precision_option,
+    quiet_option,
+    ratio_option,
+    weights_option,
+)
+from .policy import logger, setup_logging, usage_error
+
+
+@click.command("pose-eval")
+@click.argument("dataset", type=existing_dir)
+@click.option(
+    "-o",
+    "--output",
+    type=output_dir,
+    required=True,
+    help="folder for features, matches, pose_pairs.csv and pose_summary.json",
+)
+@click.option("--features", type=existing_file, help="reuse this features file")
+@click.option("--matches", type=existing_file, help="reuse this matches file (needs --features)")
+@click.option(
+    "--pairs",
+    "pair_mode",
+    default="all",
+    show_default=True,
+    help="all, consecutive, or a pairs file",
+)
+@click.option("--estimator", type=click.Choice(ESTIMATORS), default="pycolmap", show_default=True)
+@click.option(
+    "--threshold",
+    type=click.FloatRange(0, min_open=True),
+    default=DEFAULT_THRESHOLD_PX,
+    show_default=True,
+    help="RANSAC threshold (px)",
+)
+@detector_option
+@click.option(
+    "--descriptor",
+    type=descriptor_choice,
+    help="descriptor to extract with (default: gift); with --features, the one they must have",
+)
+@click.option("--max-keypoints", type=click.IntRange(min=1), default=4096, show_default=True)
+@click.option(
+    "--resize-max",
+    type=click.IntRange(min=0),
+    default=640,
+    show_default=True,
+    help="extract on images downscaled to this longer side (0: full size)",
+)
+@weights_option
+@ratio_option
+@max_distance_option
+@device_option
+@precision_option
+@click.option("--overwrite", is_flag=True, help="remake the features and matches it made before")
+@quiet_option
+def pose_eval(
+    dataset: Path,
+    output: Path,
+    features: Path | None,
+    matches: Path | None,
+    pair_mode: str,
+    estimator: str,
+    threshold: float,
+    detector: str,
+    descriptor: str | None,
+    max_keypoints: int,
+    resize_max: int,
+    weights: Path | None,
+    ratio: float | None,
+    max_distance: float | None,
+    device: str,
+    precision: str,
+    overwrite: bool,
+    quiet: bool,
+) -> None:
+    """Relative-pose errors of matched features on a posed DATASET.
+
+    DATASET is a sequence (images/ with Strecha .camera files, or images/ and a COLMAP
+    model in sparse/) or a folder of such sequences.
+    """
+    from ..evaluation.pose_eval import PAIR_MODES, PoseEvalConfig, evaluate_poses
+    from ..evaluation.pose_metrics import format_table
+    from ..features.presets import ExtractSettings
+    from ..matching.mutual_nn import MatchConfig
+    from ..runtime.devices import resolve_device
+
+    setup_logging(quiet)
+    if matches is not None and features is None:
+        usage_error("--matches needs the --features it was made from")
+    if pair_mode not in PAIR_MODES and not Path(pair_mode).is_file():
+        usage_error(f"--pairs: {pair_mode!r} is neither {' nor '.join(PAIR_MODES)} nor a file")
+    colmap_logging(quiet)
+    resolve_device(device)  # a device that is not there fails before any work
+    config = PoseEvalConfig(
+        pairs=pair_mode,
+        estimator=estimator,
+        threshold_px=threshold,
+        matcher=MatchConfig(ratio, max_distance),
+        extraction=ExtractSettings(
+            descriptor or "gift", detector, max_keypoints, resize_max=resize_max
+        ),
+        weights=weights,
+        expected_descriptor=descriptor,
+        device=device,
+        precision=precision,
+    )
+    report = evaluate_poses(
+        dataset,
+        output,
+        config,
+        features=features,
+        matches=matches,
+        progress=not quiet,
+        overwrite=overwrite,
+    )
+    click.echo(format_table(report.summaries))
+    logger.info("per-pair results in %s, summary in %s", report.pairs_csv, report.summary_json)

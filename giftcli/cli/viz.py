@@ -1,0 +1,90 @@
+"""``gift viz``: pictures of matches and keypoints."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from .options import existing_dir, existing_file, output_file, quiet_option
+from .policy import logger, setup_logging
+
+
+@click.group()
+def viz() -> None:
+    """Pictures of matches and keypoints (PNG)."""
+
+
+@viz.command("matches")
+@click.argument("image_dir", type=existing_dir)
+@click.argument("features", type=existing_file)
+@click.argument("matches_path", metavar="MATCHES", type=existing_file)
+@click.argument("name0")
+@click.argument("name1")
+@click.option("-o", "--output", type=output_file, required=True, help="PNG to write")
+@click.option(
+    "--threshold",
+    type=click.FloatRange(0, min_open=True),
+    default=2.0,
+    show_default=True,
+    help="fundamental-matrix RANSAC threshold (px) that splits inliers from outliers",
+)
+@click.option(
+    "--max-matches",
+    type=click.IntRange(min=1),
+    default=500,
+    show_default=True,
+    help="draw at most this many matches",
+)
+@quiet_option
+def viz_matches(
+    image_dir: Path,
+    features: Path,
+    matches_path: Path,
+    name0: str,
+    name1: str,
+    output: Path,
+    threshold: float,
+    max_matches: int,
+    quiet: bool,
+) -> None:
+    """Draw the matches of NAME0 and NAME1: inliers green, outliers red."""
+    from ..evaluation.pictures import draw_matches
+    from ..io.hdf5 import read_features, read_pair_matches
+    from ..io.images import read_image, write_png
+    from ..sfm.relative_pose import fundamental_inliers
+
+    setup_logging(quiet)
+    k0 = read_features(features, name0).keypoints
+    k1 = read_features(features, name1).keypoints
+    idx, _ = read_pair_matches(matches_path, name0, name1, (len(k0), len(k1)))
+    p0, p1 = k0[idx[:, 0]], k1[idx[:, 1]]
+    inliers = fundamental_inliers(p0, p1, threshold)
+    picture = draw_matches(
+        read_image(image_dir / name0),
+        read_image(image_dir / name1),
+        p0,
+        p1,
+        inliers,
+        max_matches,
+    )
+    write_png(output, picture)
+    logger.info("%d matches, %d inliers; wrote %s", len(idx), int(inliers.sum()), output)
+
+
+@viz.command("keypoints")
+@click.argument("image_dir", type=existing_dir)
+@click.argument("features", type=existing_file)
+@click.argument("name")
+@click.option("-o", "--output", type=output_file, required=True, help="PNG to write")
+@quiet_option
+def viz_keypoints(image_dir: Path, features: Path, name: str, output: Path, quiet: bool) -> None:
+    """Draw the keypoints of image NAME."""
+    from ..evaluation.pictures import draw_keypoints
+    from ..io.hdf5 import read_features
+    from ..io.images import read_image, write_png
+
+    setup_logging(quiet)
+    keypoints = read_features(features, name).keypoints
+    write_png(output, draw_keypoints(read_image(image_dir / name), keypoints))
+    logger.info("%d keypoints; wrote %s", len(keypoints), output)

@@ -1,0 +1,35 @@
+"""Named extraction settings: what to detect and describe, and at which resolution."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class ExtractSettings:
+    """How ``gift extract`` makes features (its ``--descriptor``, ``--detector``,
+    ``--max-keypoints``, ``--grid-step`` and ``--resize-max``; defaults as there).
+
+    ``resize_max`` is the longer side the network sees (0: full size); keypoints are
+    always stored in original-image pixels.
+    """
+
+    descriptor: str = "gift"
+    detector: str = "dog"
+    max_keypoints: int = 4096
+    grid_step: int = 8
+    resize_max: int = 640
+
+
+PRESETS: dict[str, ExtractSettings] = {
+    "gift-dog-4k": ExtractSettings("gift"),
+    "gift-r-dog-4k": ExtractSettings("gift-r"),
+    "gift-dw-dog-4k": ExtractSettings("gift-dw"),
+    "vcnn-dog-4k": ExtractSettings("vcnn"),
+    "sift-dog-4k": ExtractSettings("sift"),
+    "gift-dog-2k": ExtractSettings("gift", max_keypoints=2048),
+    "sift-dog-2k": ExtractSettings("sift", max_keypoints=2048),
+    "gift-grid-8": ExtractSettings("gift", detector="grid", grid_step=8),
+}
+"""The common settings by name: ``<descriptor>-<detector>-<keypoints or grid step>``, at
+the default ``resize_max`` of 640 px (``gift-dog-4k`` is ``gift extract``'s default)."""

@@ -1,0 +1,148 @@
+"""``gift import-colmap``: features and matches files into a new COLMAP database, with
+two-view geometries verified by COLMAP (so that the mapper uses them).
+
+What gets written, as COLMAP's own importer does it: a camera per image
+(:mod:`giftcli.io.colmap.cameras`), the images with their keypoints, the matches
+without the -1 entries, and the verified geometries, whose configuration is set
+(pycolmap 4.2.1 skips UNDEFINED geometries in the mapper).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ...matching.pairs import dedup_pairs, read_pairs
+from ...runtime.atomic import prepare_output, remove_stale_temporaries, temporary_path
+from ..hdf5 import H5FeatureSource, read_features, read_match_pairs, read_pair_matches
+from ..match_input import check_same_features, validate_match_input
+from ..staged_h5 import read_attrs
+from .cameras import DEFAULT_CAMERA_MODEL, cameras_for
+from .database import (
+    to_colmap_keypoints,
+    write_camera_and_rig,
+    write_db_attrs,
+    write_image_and_frame,
+)
+from .schema import (
+    DEFAULT_SCHEMA,
+    ColmapError,
+    remove_database,
+    replace_database,
+    resolve_schema,
+    rewrite_as_schema3,
+)
+from .verification import VerificationOptions, verify_database
+
+
+@dataclass
+class ImportReport:
+    """What an import wrote."""
+
+    database: Path
+    num_images: int
+    num_pairs: int
+    num_matches: int
+    num_verified_pairs: int
+    num_inlier_matches: int
+
+
+def import_colmap(
+    features: Path,
+    matches: Path,
+    database: Path,
+    image_dir: Path | None = None,
+    *,
+    camera_model: str = DEFAULT_CAMERA_MODEL,
+    single_camera: bool = False,
+    intrinsics: Path | None = None,
+    pairs: Path | None = None,
+    verification: VerificationOptions = VerificationOptions(),
+    overwrite: bool = False,
+    schema: int | None = None,
+) -> ImportReport:
+    """Write features and matches into a new COLMAP database, then verify the pairs.
+
+    Everything is checked first; the database is built under a temporary name and
+    renamed when complete, so a failure leaves no (or the old) database behind.
+
+    Args:
+        features, matches: hloc-layout files written by ``gift extract`` / ``gift match``.
+        database: the database to create.
+        image_dir: the images, for EXIF focal lengths (optional).
+        camera_model: COLMAP model of the cameras made from image sizes.
+        single_camera: one camera for all images (they must share one size).
+        intrinsics: known cameras (:func:`read_intrinsics`); they override the others.
+        pairs: a pairs file: import those pairs (default: every pair in ``matches``).
+        overwrite: replace an existing database.
+        schema: 3 (COLMAP 3.x's tables, the default) or 4 (pycolmap 4.x's); see
+            :mod:`giftcli.io.colmap.schema`.
+
+    Returns:
+        What was written, with the ``database``.
+
+    Raises:
+        ColmapError, MatchInputError: bad or inconsistent input (nothing written).
+    """
+    import pycolmap
+
+    database = Path(database)
+    schema = resolve_schema(
+        database, schema or DEFAULT_SCHEMA, overwrite=True
+    )  # a new database: checks the choice
+    prepare_output(database)
+    if database.exists() and not overwrite:
+        raise ColmapError(f"{database}: already exists; pass --overwrite to replace it")
+    source = H5FeatureSource(features)
+    names = source.names()
+    where = str(matches if pairs is None else pairs)
+    pair_list = dedup_pairs(
+        read_match_pairs(matches, names) if pairs is None else read_pairs(pairs)
+    )
+    check_same_features(read_attrs(matches), source.attrs, matches)
+    shapes = validate_match_input(source, pair_list, where)
+    pair_matches = {
+        pair: read_pair_matches(matches, *pair, (shapes[pair[0]][0], shapes[pair[1]][0]))[0]
+        for pair in pair_list
+    }
+    keypoints, sizes = {}, {}
+    for name in names:
+        feats = read_features(features, name)
+        keypoints[name] = to_colmap_keypoints(feats.keypoints)
+        sizes[name] = (int(feats.image_size[0]), int(feats.image_size[1]))
+    cameras = cameras_for(features, sizes, image_dir, camera_model, single_camera, intrinsics)
+
+    tmp = temporary_path(database)
+    remove_stale_temporaries(database)  # those of killed runs, and a failed one of ours
+    try:
+        with pycolmap.Database.open(str(tmp)) as db, pycolmap.DatabaseTransaction(db):
+            written: dict[int, tuple[int, int]] = {}
+            ids = {}
+            for name in names:
+                camera = cameras[name]
+                if id(camera) not in written:
+                    written[id(camera)] = write_camera_and_rig(db, camera)
+                ids[name] = write_image_and_frame(db, name, *written[id(camera)])
+                db.write_keypoints(ids[name], keypoints[name])
+            for (n0, n1), idx in pair_matches.items():
+                if len(idx):
+                    db.write_matches(ids[n0], ids[n1], idx.astype(np.uint32))
+        write_db_attrs(tmp, source.attrs)
+        verify_database(tmp, verification)
+        with pycolmap.Database.open(str(tmp)) as db:
+            report = ImportReport(
+                database=database,
+                num_images=db.num_images(),
+                num_pairs=db.num_matched_image_pairs(),
+                num_matches=db.num_matches(),
+                num_verified_pairs=db.num_verified_image_pairs(),
+                num_inlier_matches=db.num_inlier_matches(),
+            )
+        if schema == 3:
+            rewrite_as_schema3(tmp)
+        replace_database(tmp, database)
+    finally:
+        remove_database(tmp)
+    return report

@@ -1,0 +1,146 @@
+"""The data that crosses module boundaries: keypoints, one image's features, image pairs,
+and the protocols of detectors, descriptors, feature sources and sinks.
+
+Coordinates are gift's everywhere: the centre of the top-left pixel is (0, 0) (hloc's
+and OpenCV's convention; COLMAP's adds 0.5, see :mod:`giftcli.io.colmap.database`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+Pair = tuple[str, str]
+"""Two image names; pairs are unordered (a file never holds (a, b) and (b, a))."""
+
+
+@dataclass
+class Keypoints:
+    """Detected keypoints in pixel-centre coordinates (top-left pixel centre = (0, 0)).
+
+    ``sizes``/``angles``/``octaves`` follow OpenCV's ``KeyPoint`` (diameter in px,
+    degrees, packed octave) so that SIFT can describe DoG keypoints as it found them.
+    ``measured`` says whether sizes and angles were measured in the image (DoG) or
+    are placeholders (the grid detector, :meth:`from_xy`): only measured ones place
+    GIFT's ``detector`` group windows.
+    """
+
+    xy: np.ndarray  # (N, 2) float32
+    scores: np.ndarray  # (N,) float32
+    sizes: np.ndarray  # (N,) float32
+    angles: np.ndarray  # (N,) float32, -1 = no orientation
+    octaves: np.ndarray  # (N,) int32
+    measured: bool = True
+
+    def __len__(self) -> int:
+        return len(self.xy)
+
+    def subset(self, index: np.ndarray) -> Keypoints:
+        return Keypoints(*(a[index] for a in self.arrays()), measured=self.measured)
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        return self.xy, self.scores, self.sizes, self.angles, self.octaves
+
+    @classmethod
+    def empty(cls) -> Keypoints:
+        return cls.from_xy(np.zeros((0, 2), np.float32))
+
+    @classmethod
+    def from_xy(cls, xy: np.ndarray, size: float = 16.0) -> Keypoints:
+        """Keypoints at given (N, 2) positions, upright, of one placeholder ``size``."""
+        xy = np.asarray(xy, np.float32).reshape(-1, 2)
+        n = len(xy)
+        return cls(
+            xy,
+            np.ones(n, np.float32),
+            np.full(n, size, np.float32),
+            np.zeros(n, np.float32),
+            np.zeros(n, np.int32),
+            measured=False,
+        )
+
+    @classmethod
+    def from_cv(cls, kps: list) -> Keypoints:
+        if not kps:
+            return cls.empty()
+        return cls(
+            np.array([k.pt for k in kps], np.float32).reshape(-1, 2),
+            np.array([k.response for k in kps], np.float32),
+            np.array([k.size for k in kps], np.float32),
+            np.array([k.angle for k in kps], np.float32),
+            np.array([k.octave for k in kps], np.int32),
+        )
+
+    def to_cv(self) -> list:
+        return [
+            cv2.KeyPoint(float(x), float(y), float(s), float(a), float(r), int(o))
+            for (x, y), r, s, a, o in zip(*self.arrays(), strict=True)
+        ]
+
+
+@dataclass
+class Features:
+    """One image's features, as extracted, stored in a features file or a COLMAP
+    database, and read back (descriptors in the API orientation, (N, D))."""
+
+    keypoints: np.ndarray  # (N, 2) float32, original-image pixels
+    descriptors: np.ndarray  # (N, D) float32, L2-normalised
+    scores: np.ndarray  # (N,) float32
+    image_size: tuple[int, int]  # (W, H) of the original image
+
+
+class Detector(Protocol):
+    """Finds keypoints in an (H, W, 3) uint8 RGB image (:mod:`giftcli.features.detectors`)."""
+
+    name: str
+
+    def config(self) -> dict: ...
+    def detect(self, image: np.ndarray) -> Keypoints: ...
+
+
+class Descriptor(Protocol):
+    """Describes keypoints of an (H, W, 3) uint8 RGB image -> (N, D) float32 unit rows
+    (:mod:`giftcli.features.descriptors`)."""
+
+    name: str
+
+    def describe(self, image: np.ndarray, keypoints: Keypoints) -> np.ndarray: ...
+
+
+class FeatureSource(Protocol):
+    """Where features are read from: a features file or a COLMAP database."""
+
+    path: Path
+    attrs: dict
+
+    def names(self) -> list[str]: ...
+    def shapes(self) -> dict[str, tuple[int, int]]: ...
+    def read(self, name: str) -> Features: ...
+
+
+class FeatureSink(Protocol):
+    """Where extracted features go: a features file or a COLMAP database.
+
+    A run ends with :meth:`close` when it is complete, or :meth:`abort` after an error
+    or an interrupt (which keeps what is finished and never replaces an older output
+    with a partial one).
+    """
+
+    def done_names(self) -> set[str]: ...
+    def put(self, name: str, features: Features) -> None: ...
+    def close(self) -> None: ...
+    def abort(self) -> None: ...
+
+
+class MatchSink(Protocol):
+    """Where matches go; :meth:`close` ends a complete run, :meth:`abort` one stopped by
+    an error or an interrupt (keeping what is finished, doing no more work)."""
+
+    def is_done(self, name0: str, name1: str) -> bool: ...
+    def put(self, name0: str, name1: str, matches0: np.ndarray, scores0: np.ndarray) -> None: ...
+    def close(self) -> None: ...
+    def abort(self) -> None: ...
