@@ -261,3 +261,19 @@ def test_overwrite_replaces_the_database_only_when_done(posed_scene, tmp_path):
         db.write_keypoints(image_id, np.zeros((3, 2), np.float32))
     with pytest.raises(OutputMismatchError, match="keypoints that gift did not write"):
         ColmapFeatureSink(foreign, images, provenance(detector, sift, None))
+
+
+def test_intrinsics_file_comments_and_bad_text(tmp_path):
+    good = tmp_path / "intrinsics.txt"
+    good.write_text("# name model w h params\n\n  view00.png PINHOLE 64 48 50 50 32 24\n")
+    cameras = read_intrinsics(good)
+    assert list(cameras) == ["view00.png"] and list(cameras["view00.png"].params) == [
+        50,
+        50,
+        32,
+        24,
+    ]
+    bad = tmp_path / "binary.txt"
+    bad.write_bytes(b"\xff\xfe view00.png")
+    with pytest.raises(ColmapError, match="binary.txt: not a text intrinsics file"):
+        read_intrinsics(bad)

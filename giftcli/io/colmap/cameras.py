@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..text_lists import read_lines
 from .schema import ColmapError
 
 DEFAULT_CAMERA_MODEL = "SIMPLE_RADIAL"
@@ -44,16 +45,14 @@ def read_intrinsics(path: Path) -> dict:
     ``#`` lines are comments. Each camera is marked as having a known focal length.
 
     Raises:
-        ColmapError: a malformed line (file and line number in the message).
+        ColmapError: not text, or a malformed line (file and line number in the message).
     """
     import pycolmap
 
     path = Path(path)
     cameras = {}
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in read_lines(path, "intrinsics file", ColmapError):
         fields = line.split()
-        if not fields or fields[0].startswith("#"):
-            continue
         where = f"{path}:{number}"
         if len(fields) < 5:
             raise ColmapError(f"{where}: expected 'name MODEL WIDTH HEIGHT PARAMS...'")
