@@ -277,3 +277,22 @@ def test_intrinsics_file_comments_and_bad_text(tmp_path):
     bad.write_bytes(b"\xff\xfe view00.png")
     with pytest.raises(ColmapError, match="binary.txt: not a text intrinsics file"):
         read_intrinsics(bad)
+
+
+def test_a_second_output_gets_only_what_it_lacks(posed_scene, tmp_path):
+    """``extract -o f.h5 --colmap-db d.db`` after ``-o f.h5``: the images go into the new
+    database and the features file, which has them all, is left as it was."""
+    from giftcli import ExtractSettings, extract
+
+    images, out, database = posed_scene / "images", tmp_path / "f.h5", tmp_path / "d.db"
+    settings = ExtractSettings("sift", max_keypoints=100)
+    assert len(extract(images, out, settings).done) == 5
+    before = out.read_bytes()
+    both = extract(images, out, settings, colmap_db=database)
+    assert (len(both.done), len(both.skipped)) == (5, 0)  # described again, for the database
+    assert out.read_bytes() == before
+    source = ColmapFeatureSource(database)
+    assert source.names() == sorted(p.name for p in images.iterdir())
+    source.close()
+    again = extract(images, out, settings, colmap_db=database)
+    assert (len(again.done), len(again.skipped)) == (0, 5)

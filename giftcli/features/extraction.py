@@ -30,17 +30,24 @@ logger = logging.getLogger("giftcli")
 
 
 class TeeSink:
-    """The same features into several sinks (e.g. HDF5 and a COLMAP database)."""
+    """The same features into several sinks (e.g. HDF5 and a COLMAP database).
+
+    An image is done when every sink has it; one that only some sinks have goes to the
+    others alone, so what a sink holds is never written again.
+    """
 
     def __init__(self, sinks: list[FeatureSink]) -> None:
         self.sinks = sinks
+        self._done = [s.done_names() for s in sinks]
 
     def done_names(self) -> set[str]:
-        return set.intersection(*(s.done_names() for s in self.sinks))
+        return set.intersection(*self._done)
 
     def put(self, name: str, features: Features) -> None:
-        for s in self.sinks:
-            s.put(name, features)
+        for sink, done in zip(self.sinks, self._done, strict=True):
+            if name not in done:
+                sink.put(name, features)
+                done.add(name)
 
     def close(self) -> None:
         for s in self.sinks:
