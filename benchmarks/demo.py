@@ -100,6 +100,12 @@ def draw_pair(features: Path, matches: Path, cameras: dict, image_dir: Path, pat
     write_png(path, picture)
 
 
+def shown(path: Path) -> Path:
+    """``path`` relative to the checkout when it is inside it (as the docs show it)."""
+    path = path.resolve()
+    return path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", type=Path, help="weights folder with a manifest.json")
@@ -121,7 +127,7 @@ def main() -> int:
     print(format_table(columns, TABLE_ROWS + MODEL_ROWS))
     print(
         f"\nmatch pictures ({PICTURE_PAIR[0]}, {PICTURE_PAIR[1]}): "
-        + ", ".join(str(args.output / f"matches-{n}.png") for n in columns)
+        + ", ".join(str(shown(args.output / f"matches-{n}.png")) for n in columns)
     )
     for name, why in missing.items():
         print(f"\n{name}: not run: {why}", file=sys.stderr)
