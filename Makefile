@@ -52,15 +52,18 @@ bench: install data
 clean:
 	rm -rf $(VENV) results build dist
 
-# Training/validation images: Debian's wallpaper packages, unpacked into data/ (ignored).
-WALLPAPER_PKGS := gnome-backgrounds mate-backgrounds plasma-workspace-wallpapers ukui-wallpapers
-data: data/.stamp
+# Training/validation images: Debian's wallpaper and photo packages, unpacked into data/
+# (ignored), one stamp per package so that adding a package fetches only that one.
+# lomiri-wallpapers-*: photographs (the other lomiri, sway, desktop-base and debian-edu
+# artwork is flat graphics); python3-skimage: scikit-image's sample photographs.
+WALLPAPER_PKGS := gnome-backgrounds mate-backgrounds plasma-workspace-wallpapers ukui-wallpapers \
+	lomiri-wallpapers-16.04 lomiri-wallpapers-20.04 python3-skimage
+data: $(WALLPAPER_PKGS:%=data/debs/%.unpacked)
 
-data/.stamp:
+data/debs/%.unpacked:
 	mkdir -p data/debs data/wallpapers
-	apt-get update -qq || true
-	cd data/debs && apt-get download $(WALLPAPER_PKGS)
-	for f in data/debs/*.deb; do dpkg -x "$$f" data/wallpapers; done
+	cd data/debs && { apt-get download $* || { apt-get update -qq && apt-get download $*; }; }
+	dpkg -x "$$(ls data/debs/$*_*.deb | head -1)" data/wallpapers
 	touch $@
 
 # The shipped weights: `make train` reruns the recipe of docs/model.md exactly (stage 1

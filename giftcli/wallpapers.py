@@ -12,7 +12,8 @@ wallpaper takes its whole group out of training:
 - by content: images whose coarse gray layout (:func:`image_fingerprint`) correlates
   above :data:`NEAR_DUPLICATE_CORRELATION` are merged (resolutions, recolourings).
 
-Skipped: symlinks to an image already listed, ``screenshot.*`` previews, images with a
+Skipped: symlinks to an image already listed, ``screenshot.*`` previews, test fixtures
+(any file under a ``tests/`` folder), images with a
 side under :data:`MIN_SIDE` px, unreadable files; svg is not an image format here.
 """
 
@@ -84,7 +85,9 @@ def image_fingerprint(image: np.ndarray) -> np.ndarray:
 
 
 def _is_preview(name: str) -> bool:
-    return PurePosixPath(name).stem.lower() == "screenshot"
+    """A ``screenshot.*`` preview, or a fixture of a package's test suite (``tests/``)."""
+    path = PurePosixPath(name)
+    return path.stem.lower() == "screenshot" or "tests" in path.parts[:-1]
 
 
 def scan_wallpapers(root: Path, progress: bool = False) -> list[Wallpaper]:

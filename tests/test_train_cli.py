@@ -18,6 +18,7 @@ from conftest import make_texture
 from giftcli.cli import cli
 from giftcli.weights import load_model
 
+WINDOW_ARGS = ["--window-reference-size", "2.5", "--window-sizes", "2,20"]
 TINY = ["--width", "96", "--height", "72", "--num-points", "16", "--batch-size", "1", "-q"]
 
 
@@ -56,6 +57,7 @@ def test_train_writes_loadable_weights_and_provenance(train_images, tmp_path, mo
             str(tmp_path / "exclude.txt"),
             "--motion",
             "wide-half",
+            *(WINDOW_ARGS if model == "gift-dw" else []),
         ]
     )
     loaded, sha = load_model(model, "cpu", out.parent)
@@ -66,6 +68,10 @@ def test_train_writes_loadable_weights_and_provenance(train_images, tmp_path, mo
     assert not any("held_out" in p for p in info["data_list"])
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["sample"]["modes"]["rotate_wide"] == pytest.approx(0.25)
+    if model == "gift-dw":  # the run's window settings reach the manifest and the config
+        assert manifest[model]["settings"]["window"]["reference_size"] == 2.5
+        assert loaded.settings.window.reference_size == 2.5
+        assert config["sample"]["window_sizes"] == [2.0, 20.0]
     log = (tmp_path / "run" / "log.csv").read_text().splitlines()
     assert len(log) == 1 + 4  # header + 2 + 2 steps (vcnn: 4 steps of one stage)
     rng = np.random.default_rng(0)
@@ -125,3 +131,11 @@ def test_train_killed_and_resumed_gives_the_same_weights(train_images, tmp_path,
     assert json.loads((run_b / "config.json").read_text())["precision"] == precision
     steps = [line.split(",")[:2] for line in log.read_text().splitlines()[1:]]
     assert steps == [["stage1", str(i)] for i in range(1, 7)] + [["stage2", "1"], ["stage2", "2"]]
+
+
+@pytest.mark.parametrize("sizes", ["2", "3,2", "a,b", "0,4"])
+def test_train_refuses_bad_window_sizes(train_images, tmp_path, sizes) -> None:
+    args = [str(train_images), "-o", str(tmp_path / "w.pt"), "--model", "gift-dw"]
+    result = CliRunner().invoke(cli, ["train", *args, "--window-sizes", sizes, *TINY])
+    assert result.exit_code == 1 and "--window-sizes" in result.output
+    assert not (tmp_path / "w.pt").exists()

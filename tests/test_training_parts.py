@@ -17,9 +17,10 @@ from giftcli.training.homography_modes import (
     sample_homography,
 )
 from giftcli.training.samples import (
-    SIMULATED_SIZES,
+    DOG_SIZES,
     ImagePool,
     SampleConfig,
+    draw_sizes,
     make_sample,
     simulate_detections,
 )
@@ -205,8 +206,17 @@ def test_sample_correspondences_follow_the_homography(tmp_path, texture) -> None
     turn = (exact.angles1[:n] - exact.angles0 - angle + 180.0) % 360.0 - 180.0
     np.testing.assert_allclose(turn, 0.0, atol=1e-9)
     assert len(exact.sizes1) == len(exact.angles1) == n + rows * cols
-    lo, hi = SIMULATED_SIZES
-    assert (exact.sizes0 >= lo).all() and (exact.sizes0 <= hi).all()
+    assert (exact.sizes0 >= DOG_SIZES[0]).all() and (exact.sizes0 <= DOG_SIZES[-1]).all()
     noisy = simulate_detections(sample, cfg, np.random.default_rng(4))
     spread = np.log2(noisy.sizes1[:n] / noisy.sizes0 / scale).std()
     assert 0.05 < spread < 0.2  # cfg.window_noise[0] = 0.1 octave
+
+
+def test_drawn_sizes_follow_their_quantile_table() -> None:
+    rng = np.random.default_rng(0)
+    sizes = draw_sizes(DOG_SIZES, 200_000, rng)
+    quantiles = np.quantile(sizes, np.linspace(0, 1, len(DOG_SIZES)))
+    np.testing.assert_allclose(quantiles, DOG_SIZES, rtol=0.02)
+    # a two-entry table is log-uniform: its log2 has the mean and spread of a uniform
+    logs = np.log2(draw_sizes((2.0, 32.0), 200_000, rng))
+    assert abs(logs.mean() - 3.0) < 0.01 and abs(logs.std() - 4 / np.sqrt(12)) < 0.01

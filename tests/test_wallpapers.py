@@ -47,6 +47,8 @@ def tree(tmp_path: Path) -> Path:
     write_image(root / f"{mate}/Aurora-Warm-no-logo.png", warm)
     write_image(root / f"{mate}/tiny.png", make_texture(200, 300, seed=8))
     write_image(root / "usr/share/backgrounds/omega.jpg", make_texture(480, 640, seed=9))
+    fixture = "usr/lib/python3/dist-packages/skimage/registration/tests/data/moved.png"
+    write_image(root / fixture, make_texture(480, 640, seed=10))
     return root
 
 
@@ -83,7 +85,10 @@ def test_scan_groups_twins_and_skips_the_rest(tree: Path) -> None:
         "omega": ["omega.jpg"],
     }
     names = {wp.name for wp in wallpapers}
-    assert not any(n.endswith(("640x480.jpg", "screenshot.png", "tiny.png", ".svg")) for n in names)
+    assert not any(
+        n.endswith(("640x480.jpg", "screenshot.png", "tiny.png", ".svg", "moved.png"))
+        for n in names
+    )
 
 
 def test_split_holds_out_whole_groups(tree: Path, tmp_path: Path) -> None:

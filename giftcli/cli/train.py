@@ -100,6 +100,20 @@ from .common import device_option, fail, logger, precision_option, quiet_option,
     show_default=True,
     help="gift-dw: detector error of the simulated detections, std in octaves and degrees",
 )
+@click.option(
+    "--window-reference-size",
+    type=click.FloatRange(min=0.0, min_open=True),
+    default=None,
+    help="gift-dw: keypoint diameter in px whose group window starts at full resolution "
+    "[default: the architecture's, 3.0]",
+)
+@click.option(
+    "--window-sizes",
+    type=str,
+    default=None,
+    help="gift-dw: simulated detector diameters in px at evenly spaced quantiles, "
+    "comma-separated (two values: log-uniform) [default: DoG's on the training images]",
+)
 @device_option
 @precision_option
 @quiet_option
@@ -126,6 +140,8 @@ def train(
     seed: int,
     resume: bool,
     window_noise: tuple[float, float],
+    window_reference_size: float | None,
+    window_sizes: str | None,
     device: str,
     precision: str,
     quiet: bool,
@@ -135,7 +151,7 @@ def train(
     from ..images import list_images, read_name_list
     from ..precision import resolve_precision
     from ..training.homography_modes import MOTION_MIXES
-    from ..training.samples import SampleConfig
+    from ..training.samples import DOG_SIZES, SampleConfig
     from ..training.trainer import TrainConfig, Trainer
 
     setup_logging(quiet)
@@ -145,6 +161,14 @@ def train(
         names = [n for n in names if n not in excluded]
     if len(names) < 2:
         fail(f"{image_dir}: training needs at least 2 images, found {len(names)}")
+    sizes = DOG_SIZES
+    if window_sizes is not None:
+        try:
+            sizes = tuple(float(v) for v in window_sizes.split(","))
+        except ValueError:
+            fail(f"--window-sizes: {window_sizes!r} is not a comma-separated list of numbers")
+        if len(sizes) < 2 or min(sizes) <= 0 or list(sizes) != sorted(sizes):
+            fail(f"--window-sizes: {window_sizes!r} needs 2+ increasing positive sizes")
     config = TrainConfig(
         model=model,
         stage1_steps=stage1_steps,
@@ -154,6 +178,7 @@ def train(
         val_every=val_every,
         checkpoint_every=checkpoint_every,
         mining=mining,
+        window_reference_size=window_reference_size,
         precision=resolve_precision(precision, resolve_device(device)),
         sample=SampleConfig(
             width=width,
@@ -162,6 +187,7 @@ def train(
             grid_interval=grid_interval or max(2, round(16 * width / 640)),
             modes=MOTION_MIXES[motion],
             window_noise=window_noise,
+            window_sizes=sizes,
         ),
     )
     trainer = Trainer(

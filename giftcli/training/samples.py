@@ -19,6 +19,19 @@ from ..synthetic import project_points, truncated_normal, warp_homography
 from .homography_modes import AUTHORS_MODES, MotionMode, local_scale_rotation, sample_homography
 from .photometric import augment
 
+DOG_SIZES = (1.82, 1.98, 2.14, 2.39, 2.61, 2.95, 3.39, 4.15, 5.18, 8.04, 29.12)
+"""DoG keypoint diameters in px at 11 evenly spaced quantiles, 1 % to 99 %: DoG (1024
+keypoints) on the 111 training images at 480x360, the test size (docs/model.md)."""
+
+
+def draw_sizes(table: tuple[float, ...], count: int, rng: np.random.Generator) -> np.ndarray:
+    """``count`` sizes whose quantiles are ``table`` (evenly spaced), log-linear between.
+
+    A two-entry table ``(lo, hi)`` is the log-uniform distribution on ``[lo, hi]``.
+    """
+    logs = np.log2(np.asarray(table, np.float64))
+    return 2.0 ** np.interp(rng.uniform(0.0, 1.0, count), np.linspace(0, 1, len(logs)), logs)
+
 
 @dataclass(frozen=True)
 class SampleConfig:
@@ -36,6 +49,8 @@ class SampleConfig:
     modes: tuple[MotionMode, ...] = AUTHORS_MODES
     window_noise: tuple[float, float] = (0.1, 10.0)
     """Detector error of simulated detections: std in octaves and in degrees."""
+    window_sizes: tuple[float, ...] = DOG_SIZES
+    """Simulated detector sizes in px at evenly spaced quantiles (see :func:`draw_sizes`)."""
 
 
 @dataclass
@@ -75,11 +90,6 @@ class Detections:
     angles1: np.ndarray
 
 
-SIMULATED_SIZES = (1.8, 14.4)
-"""Range of simulated DoG diameters in px (log-uniform): the 5-95 % range of DoG
-sizes on the validation images (benchmarks/dog_geometry.py, docs/model.md)."""
-
-
 def simulate_detections(
     sample: TrainingSample, cfg: SampleConfig, rng: np.random.Generator
 ) -> Detections:
@@ -91,13 +101,12 @@ def simulate_detections(
     random ones. Group windows placed from these see what inference will see.
     """
     n, g = len(sample.points0), len(sample.grid1)
-    lo, hi = np.log2(SIMULATED_SIZES)
     noise_oct, noise_deg = cfg.window_noise
-    sizes0 = 2.0 ** rng.uniform(lo, hi, n)
+    sizes0 = draw_sizes(cfg.window_sizes, n, rng)
     angles0 = rng.uniform(0.0, 360.0, n)
     sizes1 = sizes0 * sample.local_scale * 2.0 ** rng.normal(0.0, noise_oct, n)
     angles1 = (angles0 + sample.local_angle + rng.normal(0.0, noise_deg, n)) % 360.0
-    grid_sizes = 2.0 ** rng.uniform(lo, hi, g)
+    grid_sizes = draw_sizes(cfg.window_sizes, g, rng)
     grid_angles = rng.uniform(0.0, 360.0, g)
     return Detections(
         sizes0,

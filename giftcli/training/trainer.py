@@ -19,7 +19,7 @@ import io
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +28,14 @@ import torch
 from ..atomic import atomic_write_text
 from ..group_features import group_features_from_warps
 from ..group_sampling import GIFT_GRID, GroupGrid, warp_group
-from ..models import GIFTModel, VCNNModel, build_model, cnn_descriptors, describe_with_cnn
+from ..models import (
+    GIFTModel,
+    ModelSettings,
+    VCNNModel,
+    build_model,
+    cnn_descriptors,
+    describe_with_cnn,
+)
 from ..networks import VanillaCNN
 from ..precision import DTYPES
 from ..progress import progress_bar
@@ -70,7 +77,20 @@ class TrainConfig:
     val_pairs_per_split: int = 8
     val_keypoints: int = 512
     checkpoint_every: int = 25
+    window_reference_size: float | None = None
+    """Detector windows: the keypoint diameter (px) whose window starts at full
+    resolution; None keeps the architecture's."""
     sample: SampleConfig = field(default_factory=SampleConfig)
+
+    def model_settings(self) -> ModelSettings:
+        """The architecture of ``model`` with this run's window settings."""
+        settings = ARCHITECTURES[self.model]
+        if self.window_reference_size is None:
+            return settings
+        if settings.window.mode != "detector":
+            raise ValueError(f"{self.model} has fixed group windows: no reference size to set")
+        window = replace(settings.window, reference_size=self.window_reference_size)
+        return replace(settings, window=window)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -402,7 +422,7 @@ class Trainer:
         """Train every stage, register the best weights at ``output``; returns provenance."""
         cfg = self.config
         torch.manual_seed(cfg.seed)
-        model = build_model(ARCHITECTURES[cfg.model]).to(self.device)
+        model = build_model(cfg.model_settings()).to(self.device)
         dtype = DTYPES[cfg.precision]
         atomic_write_text(self.run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2))
         atomic_write_text(
