@@ -139,3 +139,21 @@ def test_train_refuses_bad_window_sizes(train_images, tmp_path, sizes) -> None:
     result = CliRunner().invoke(cli, ["train", *args, "--window-sizes", sizes, *TINY])
     assert result.exit_code == 1 and "--window-sizes" in result.output
     assert not (tmp_path / "w.pt").exists()
+
+
+def test_resume_refuses_other_settings_or_images(train_images, tmp_path) -> None:
+    run = tmp_path / "run"
+    common = [str(train_images), "-o", str(tmp_path / "w.pt"), "--run-dir", str(run)]
+    steps = ["--stage1-steps", "1", "--stage2-steps", "0"]
+    _train([*common, *steps])
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    (tmp_path / "two.txt").write_text("img0.png\nimg1.png\n")
+    for change, expected in (
+        (["--seed", "1"], "seed: 0 -> 1"),
+        (["--image-list", str(tmp_path / "two.txt")], "another list of training images"),
+    ):
+        result = CliRunner().invoke(cli, ["train", *common, *steps, *change, "--resume", *TINY])
+        assert result.exit_code == 1, result.output
+        assert "cannot resume" in result.output and expected in result.output
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before
+    _train([*common, *steps, "--resume"])  # the same command still resumes

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from ..atomic import atomic_write_text
+from ..errors import GiftError
 from ..group_features import group_features_from_warps
 from ..group_sampling import GIFT_GRID, GroupGrid, warp_group
 from ..models import (
@@ -56,6 +57,17 @@ STAGE_IDS = {"stage1": 1, "stage2": 2, "vcnn": 3}
 
 Mining = tuple[float, str, torch.Generator]
 """(margin, rule, generator) of the negative mining, see :func:`mine_violator`."""
+
+
+class RunMismatchError(GiftError, ValueError):
+    """``--resume`` with settings or images other than the run folder's."""
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_flatten(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
 
 
 @dataclass
@@ -418,16 +430,35 @@ class Trainer:
         if best.exists():
             module.load_state_dict(torch.load(best, map_location="cpu", weights_only=True)["model"])
 
+    def _check_same_run(self, config_text: str, data_text: str) -> None:
+        """Refuse to resume a run folder that was started with other settings or images."""
+        for name, text in (("config.json", config_text), ("data_list.txt", data_text)):
+            path = self.run_dir / name
+            if not path.exists() or path.read_text() == text:
+                continue
+            if name == "config.json":
+                old, new = _flatten(json.loads(path.read_text())), _flatten(json.loads(text))
+                changed = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
+                what = ", ".join(f"{k}: {old.get(k)} -> {new.get(k)}" for k in changed[:3])
+            else:
+                what = "another list of training images"
+            raise RunMismatchError(
+                f"{self.run_dir}: cannot resume, the run was started with other settings "
+                f"({what}); use a new --run-dir or the original command"
+            )
+
     def train(self, output: Path, resume: bool = False) -> dict:
         """Train every stage, register the best weights at ``output``; returns provenance."""
         cfg = self.config
         torch.manual_seed(cfg.seed)
         model = build_model(cfg.model_settings()).to(self.device)
         dtype = DTYPES[cfg.precision]
-        atomic_write_text(self.run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2))
-        atomic_write_text(
-            self.run_dir / "data_list.txt", "\n".join(str(p) for p in self.image_paths) + "\n"
-        )
+        config_text = json.dumps(cfg.to_dict(), indent=2)
+        data_text = "\n".join(str(p) for p in self.image_paths) + "\n"
+        if resume:
+            self._check_same_run(config_text, data_text)
+        atomic_write_text(self.run_dir / "config.json", config_text)
+        atomic_write_text(self.run_dir / "data_list.txt", data_text)
         t0 = time.time()
         scores: dict[str, float | None] = {}
         if isinstance(model, VCNNModel):
