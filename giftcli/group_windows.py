@@ -14,6 +14,10 @@ embedder is not cyclic, is centred on the detector's orientation:
   OpenCV's keypoint angle in degrees (positive angles in the group grid turn image
   content clockwise, OpenCV's angle turns the other way: hence the sign).
 
+With ``scale_substeps`` k > 1 the pyramid also has k - 1 levels between each two of
+the embedder's (k = 2: half-octave levels), so that a window starts at the nearest
+1/k step and still reads levels one embedder step apart.
+
 With ``interpolate`` the start is not rounded: the window's features are interpolated
 linearly between the neighbouring whole-step windows, so that a descriptor changes
 smoothly with the measured scale and angle instead of jumping between 45-degree bins.
@@ -44,20 +48,30 @@ class GroupWindow:
     depth: int = 8
     reference_size: float = 3.0
     interpolate: bool = False
+    scale_substeps: int = 1
 
     def __post_init__(self) -> None:
         if self.mode not in WINDOWS:
             raise ValueError(f"unknown group window {self.mode!r}; choose from {list(WINDOWS)}")
         if self.reference_size <= 0:
             raise ValueError(f"reference_size must be > 0, got {self.reference_size}")
+        if self.scale_substeps < 1:
+            raise ValueError(f"scale_substeps must be >= 1, got {self.scale_substeps}")
 
     def to_dict(self) -> dict:
-        return {
+        d = {
             "mode": self.mode,
             "depth": self.depth,
             "reference_size": self.reference_size,
             "interpolate": self.interpolate,
         }
+        if self.scale_substeps != 1:  # manifests from before the setting stay as they were
+            d["scale_substeps"] = self.scale_substeps
+        return d
+
+    def span(self, embed: GroupGrid) -> int:
+        """Sampled levels one window covers, first to last."""
+        return (embed.num_scales - 1) * self.scale_substeps + 1
 
     @classmethod
     def from_dict(cls, d: dict | None) -> GroupWindow:
@@ -68,6 +82,7 @@ class GroupWindow:
             int(d["depth"]),
             float(d["reference_size"]),
             bool(d.get("interpolate", False)),
+            int(d.get("scale_substeps", 1)),
         )
 
     def sample_grid(self, embed: GroupGrid) -> GroupGrid:
@@ -81,7 +96,8 @@ class GroupWindow:
             step = rotation_step(embed)
             count = round(360.0 / step)
             rotations = tuple(-180.0 + step * j for j in range(count))
-        return GroupGrid(self.depth, embed.scale_step, rotations, cyclic=True)
+        k = self.scale_substeps
+        return GroupGrid((self.depth - 1) * k + 1, embed.scale_step ** (1 / k), rotations, True)
 
 
 def rotation_step(grid: GroupGrid) -> float:
@@ -112,7 +128,8 @@ def window_starts(
     """Per-keypoint (scale start, rotation start) positions in the sampled grid, in steps.
 
     Whole steps, or fractional ones with ``window.interpolate``. ``depth`` is the
-    number of scale levels actually sampled (see :func:`usable_depth`).
+    number of scale levels actually sampled (see :func:`usable_depth`); scale starts
+    count sampled levels (1 / ``scale_substeps`` of an embedder step each).
     """
     scale_start = np.zeros(count, np.float64)
     rot_start = np.zeros(count, np.float64)
@@ -123,8 +140,9 @@ def window_starts(
         sizes = np.asarray(sizes, np.float64)
         measured = sizes > 0
         octaves = np.log2(np.where(measured, sizes, 1.0) / window.reference_size)
-        levels = snap(octaves / np.log2(1.0 / embed.scale_step))
-        scale_start = np.where(measured, np.clip(levels, 0, depth - embed.num_scales), 0.0)
+        levels = snap(octaves / np.log2(1.0 / embed.scale_step) * window.scale_substeps)
+        last = depth - window.span(embed)
+        scale_start = np.where(measured, np.clip(levels, 0, last), 0.0)
     if not embed.cyclic:
         step = rotation_step(embed)
         sampled = window.sample_grid(embed)
@@ -139,34 +157,41 @@ def window_starts(
     return scale_start, rot_start
 
 
-def _gather(feats: torch.Tensor, s0: torch.Tensor, r0: torch.Tensor, embed: GroupGrid):
+def _gather(feats: torch.Tensor, s0, r0, embed: GroupGrid, scale_stride: int):
     n, _, _, r_all = feats.shape
-    s_idx = s0[:, None] + torch.arange(embed.num_scales, device=feats.device)
+    s_idx = s0[:, None] + scale_stride * torch.arange(embed.num_scales, device=feats.device)
     r_idx = (r0[:, None] + torch.arange(embed.num_rotations, device=feats.device)) % r_all
     rows = torch.arange(n, device=feats.device)[:, None, None]
     return feats.permute(0, 2, 3, 1)[rows, s_idx[:, :, None], r_idx[:, None, :]]
 
 
 def select_windows(
-    feats: torch.Tensor, scale_start: torch.Tensor, rot_start: torch.Tensor, embed: GroupGrid
+    feats: torch.Tensor,
+    scale_start: torch.Tensor,
+    rot_start: torch.Tensor,
+    embed: GroupGrid,
+    scale_stride: int = 1,
 ) -> torch.Tensor:
     """Each keypoint's (S, R) window out of (N, C, S', R') sampled group features.
 
-    Whole-step starts gather; fractional ones interpolate bilinearly between the four
-    neighbouring whole-step windows. Rotations wrap around (the sampled grid covers
-    the full circle); scale windows never leave the sampled levels (starts are clipped).
+    The window reads every ``scale_stride``-th sampled level (the window's
+    ``scale_substeps``). Whole-step starts gather; fractional ones interpolate
+    bilinearly between the four neighbouring whole-step windows. Rotations wrap around
+    (the sampled grid covers the full circle); scale windows never leave the sampled
+    levels (starts are clipped).
     """
     s_lo, r_lo = scale_start.floor(), rot_start.floor()
     ws = (scale_start - s_lo).to(feats.dtype)[:, None, None, None]
     wr = (rot_start - r_lo).to(feats.dtype)[:, None, None, None]
     s_lo, r_lo = s_lo.long(), r_lo.long()
-    s_hi = (s_lo + 1).clamp(max=feats.shape[2] - embed.num_scales)
-    picked = _gather(feats, s_lo, r_lo, embed)
+    s_hi = (s_lo + 1).clamp(max=feats.shape[2] - (embed.num_scales - 1) * scale_stride - 1)
+    k = scale_stride
+    picked = _gather(feats, s_lo, r_lo, embed, k)
     if bool((ws > 0).any() or (wr > 0).any()):
         picked = (
             (1 - ws) * (1 - wr) * picked
-            + (1 - ws) * wr * _gather(feats, s_lo, r_lo + 1, embed)
-            + ws * (1 - wr) * _gather(feats, s_hi, r_lo, embed)
-            + ws * wr * _gather(feats, s_hi, r_lo + 1, embed)
+            + (1 - ws) * wr * _gather(feats, s_lo, r_lo + 1, embed, k)
+            + ws * (1 - wr) * _gather(feats, s_hi, r_lo, embed, k)
+            + ws * wr * _gather(feats, s_hi, r_lo + 1, embed, k)
         )
     return picked.permute(0, 3, 1, 2)

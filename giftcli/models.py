@@ -95,7 +95,7 @@ class GIFTModel(nn.Module):
             height, width = image.shape[:2]
             depth = usable_depth(width, height, grid, self.extractor.stride)
             grid = GroupGrid(
-                max(depth, self.grid.num_scales), grid.scale_step, grid.rotations_deg, True
+                max(depth, window.span(self.grid)), grid.scale_step, grid.rotations_deg, True
             )
         with torch.no_grad():
             gfeats = compute_group_features(
@@ -111,6 +111,7 @@ class GIFTModel(nn.Module):
             torch.from_numpy(scale_start).to(device),
             torch.from_numpy(rot_start).to(device),
             self.grid,
+            window.scale_substeps,
         )
 
     @torch.no_grad()

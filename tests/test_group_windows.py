@@ -122,3 +122,20 @@ def test_interpolated_windows_blend_the_neighbouring_steps():
     hi_r = select_windows(feats, whole[0], (r0 + 1) % 8, GIFT_GRID)
     torch.testing.assert_close(out[0], 0.75 * lo[0] + 0.25 * hi_s[0])  # a quarter step up
     torch.testing.assert_close(out[1], 0.5 * lo[1] + 0.5 * hi_r[1])  # half a step round
+
+
+def test_half_octave_levels_sit_between_the_octaves():
+    window = GroupWindow("detector", depth=8, scale_substeps=2)
+    grid = window.sample_grid(GIFT_GRID)
+    assert grid.num_scales == 15 and window.span(GIFT_GRID) == 9
+    np.testing.assert_allclose(grid.scales[::2], GIFT_GRID.scales + (0.5**5, 0.5**6, 0.5**7))
+    np.testing.assert_allclose(grid.scales[1], 2**-0.5)
+    # starts count half-octaves: a 3 * 2^1.5 px keypoint starts 3 levels deep, clipped to 15 - 9
+    sizes = np.array([3.0, 3.0 * 2**1.5, 3.0 * 2**5])
+    assert window_starts(window, GIFT_GRID, 15, sizes, None, 3)[0].tolist() == [0, 3, 6]
+    # the window reads every second level: octaves apart, like the embedder's grid
+    feats = torch.arange(15 * 8, dtype=torch.float32).reshape(1, 1, 15, 8)
+    out = select_windows(feats, torch.tensor([3]), torch.tensor([0]), GIFT_GRID, 2)
+    torch.testing.assert_close(out[0, 0, :, 0], feats[0, 0, [3, 5, 7, 9, 11], 0])
+    assert GroupWindow.from_dict(window.to_dict()) == window
+    assert "scale_substeps" not in GroupWindow("detector").to_dict()
