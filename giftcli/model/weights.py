@@ -23,6 +23,7 @@ import torch
 
 from ..runtime.atomic import atomic_write_bytes, atomic_write_text
 from ..runtime.errors import GiftError
+from ..runtime.settings_diff import changed_settings
 from .descriptor_models import GIFTModel, ModelSettings, VCNNModel, build_model
 from .group_sampling import GIFT_GRID, GIFT_R_GRID
 from .group_windows import GroupWindow
@@ -74,19 +75,8 @@ def read_manifest(directory: Path | None = None) -> dict:
 
 def settings_differences(expected: ModelSettings, found: ModelSettings) -> list[str]:
     """``key=found (not expected)`` for every setting of ``found`` that differs."""
-    want, got = _flat(expected.to_dict()), _flat(found.to_dict())
-    return [
-        f"{k}={got.get(k)!r} (not {want.get(k)!r})"
-        for k in sorted(want.keys() | got.keys())
-        if want.get(k) != got.get(k)
-    ]
-
-
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
-    return out
+    changed = changed_settings(expected.to_dict(), found.to_dict())
+    return [f"{k}={new!r} (not {old!r})" for k, old, new in changed]
 
 
 def _train_hint(name: str) -> str:

@@ -14,28 +14,23 @@ validation score, and the best-scoring weights are what gets shipped.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..model.descriptor_models import (
-    VCNNModel,
-    build_model,
-    describe_with_cnn,
-)
+from ..model.descriptor_models import ModelSettings, VCNNModel, build_model, describe_with_cnn
 from ..model.group_sampling import GIFT_GRID
 from ..model.precision import DTYPES
 from ..model.weights import ARCHITECTURES, register_weights, save_torch_atomic
 from ..runtime.atomic import atomic_write_text
 from ..runtime.progress import progress_bar
 from .loss_terms import stage1_terms, stage2_terms, vcnn_terms
+from .run_folder import RunFolder
 from .samples import ImagePool, SampleConfig, make_sample
 from .schedule import exclusion_radius, learning_rate
 from .triplet_loss import (
@@ -67,7 +62,20 @@ class TrainConfig:
     val_pairs_per_split: int = 8
     val_keypoints: int = 512
     checkpoint_every: int = 25
+    window_reference_size: float | None = None
+    """Detector windows: the keypoint diameter (px) whose window starts at full
+    resolution; None keeps the architecture's."""
     sample: SampleConfig = field(default_factory=SampleConfig)
+
+    def model_settings(self) -> ModelSettings:
+        """The architecture of ``model`` with this run's window settings."""
+        settings = ARCHITECTURES[self.model]
+        if self.window_reference_size is None:
+            return settings
+        if settings.window.mode != "detector":
+            raise ValueError(f"{self.model} has fixed group windows: no reference size to set")
+        window = replace(settings.window, reference_size=self.window_reference_size)
+        return replace(settings, window=window)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -107,7 +115,7 @@ class Trainer:
         self.device = device
         self.stage1_from = stage1_from
         self.progress = progress
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.run = RunFolder(self.run_dir)
         self.val_pairs = self._load_val(val_dir) if val_dir else []
         self.pool: ImagePool | None = None
 
@@ -145,37 +153,6 @@ class Trainer:
         )
         return float(np.mean(list(splits.values()))) if splits else None
 
-    # ----------------------------------------------------------------- checkpoints
-    def _ckpt_path(self, stage: str) -> Path:
-        return self.run_dir / f"{stage}-last.pt"
-
-    def _best_path(self, stage: str) -> Path:
-        return self.run_dir / f"{stage}-best.pt"
-
-    def _log(self, row: dict) -> None:
-        path = self.run_dir / "log.csv"
-        new = not path.exists()
-        with open(path, "a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(row))
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
-
-    def _truncate_log(self, stage: str, step: int) -> None:
-        """Drop log rows past the checkpoint being resumed from."""
-        path = self.run_dir / "log.csv"
-        if not path.exists():
-            return
-        with open(path, newline="") as f:
-            rows = list(csv.DictReader(f))
-        keep = [r for r in rows if not (r["stage"] == stage and int(r["step"]) > step)]
-        if keep:
-            out = io.StringIO()
-            writer = csv.DictWriter(out, fieldnames=list(keep[0]))
-            writer.writeheader()
-            writer.writerows(keep)
-            atomic_write_text(path, out.getvalue())
-
     # ----------------------------------------------------------------- loop
     def _run_stage(
         self,
@@ -190,14 +167,14 @@ class Trainer:
         cfg = self.config
         optim = torch.optim.Adam(params, lr=cfg.lr_max)
         start, best = 0, None
-        ckpt = self._ckpt_path(stage)
+        ckpt = self.run.checkpoint(stage)
         if resume and ckpt.exists():
             state = torch.load(ckpt, map_location="cpu", weights_only=True)
             module.load_state_dict(state["model"])
             optim.load_state_dict(state["optim"])
             start, best = int(state["step"]), state["best"]
             best = None if best is None or np.isnan(best) else float(best)
-            self._truncate_log(stage, start)
+            self.run.truncate_log(stage, start)
             logger.info("%s: resuming at step %d", stage, start)
         if start >= steps:
             return best
@@ -240,7 +217,7 @@ class Trainer:
                     if val is not None and (best is None or val > best):
                         best = val
                         save_torch_atomic(
-                            self._best_path(stage),
+                            self.run.best(stage),
                             {"model": module.state_dict(), "step": done, "val": val},
                         )
                     logger.info(
@@ -251,7 +228,7 @@ class Trainer:
                         best if best is not None else float("nan"),
                     )
                 now = time.time()
-                self._log(
+                self.run.log(
                     {
                         "stage": stage,
                         "step": done,
@@ -278,7 +255,7 @@ class Trainer:
 
     def _finish_stage(self, stage: str, module: torch.nn.Module) -> None:
         """Load the best validated weights of a stage (the last ones without validation)."""
-        best = self._best_path(stage)
+        best = self.run.best(stage)
         if best.exists():
             module.load_state_dict(torch.load(best, map_location="cpu", weights_only=True)["model"])
 
@@ -286,12 +263,11 @@ class Trainer:
         """Train every stage, register the best weights at ``output``; returns provenance."""
         cfg = self.config
         torch.manual_seed(cfg.seed)
-        model = build_model(ARCHITECTURES[cfg.model]).to(self.device)
+        model = build_model(cfg.model_settings()).to(self.device)
         dtype = DTYPES[cfg.precision]
-        atomic_write_text(self.run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2))
-        atomic_write_text(
-            self.run_dir / "data_list.txt", "\n".join(str(p) for p in self.image_paths) + "\n"
-        )
+        config_text = json.dumps(cfg.to_dict(), indent=2)
+        data_text = "\n".join(str(p) for p in self.image_paths) + "\n"
+        self.run.start(config_text, data_text, resume)
         t0 = time.time()
         scores: dict[str, float | None] = {}
         if isinstance(model, VCNNModel):
