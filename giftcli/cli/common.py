@@ -108,6 +108,24 @@ colmap_schema_option = click.option(
 )
 
 
+def _parse_cluster(_ctx, _param, value: str | None):
+    from ..cluster.engine import ClusterSpec
+
+    try:
+        return None if value is None else ClusterSpec.parse(value)
+    except ValueError as e:
+        raise click.BadParameter(str(e)) from e
+
+
+cluster_option = click.option(
+    "--cluster",
+    metavar="local:N|tcp://HOST:PORT",
+    callback=_parse_cluster,
+    help="run on a Dask cluster: N local worker processes, or the scheduler at that "
+    "address (needs gift[cluster]; see docs/usage.md, Large collections)",
+)
+
+
 def load_descriptors(
     names: list[str], device: str, weights: Path | None, precision: str = "auto"
 ) -> tuple[list, dict[str, str]]:

@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
+if TYPE_CHECKING:
+    from ..cluster.engine import ClusterSpec
+
 from .common import (
+    cluster_option,
     colmap_schema_option,
     device_option,
     fail,
@@ -82,6 +88,7 @@ from .common import (
 @device_option
 @precision_option
 @click.option("--overwrite", is_flag=True, help="recompute every image, replace the output")
+@cluster_option
 @quiet_option
 def extract(
     image_dir: Path,
@@ -99,6 +106,7 @@ def extract(
     device: str,
     precision: str,
     overwrite: bool,
+    cluster: ClusterSpec | None,
     quiet: bool,
 ) -> None:
     """Detect keypoints and describe them for every image under IMAGE_DIR."""
@@ -133,9 +141,15 @@ def extract(
             opened.pop_all()
         sink = sinks[0] if len(sinks) == 1 else TeeSink(sinks)
         budget = None if max_memory is None else int(max_memory * GB)
-        report = extract_features(
-            image_dir, sink, det, desc, resize_max, image_list, not quiet, budget
-        )
+        run = extract_features
+        if cluster is not None:
+            from ..cluster.driver import extract_on_cluster
+
+            work = output or colmap_db
+            run = functools.partial(
+                extract_on_cluster, cluster, work, weights=weights, overwrite=overwrite
+            )
+        report = run(image_dir, sink, det, desc, resize_max, image_list, not quiet, budget)
     logger.info(
         "extracted %d image(s), skipped %d already done, %d without keypoints, %d failed",
         len(report.done),

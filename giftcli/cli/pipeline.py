@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
+if TYPE_CHECKING:
+    from ..cluster.engine import ClusterSpec
+
 from ..relative_pose import DEFAULT_THRESHOLD_PX
 from .common import (
+    cluster_option,
     colmap_schema_option,
     device_option,
     fail,
@@ -93,6 +99,7 @@ def pairs(source: Path, output: Path, exhaustive: bool, sequential: int | None, 
 @verify_error_option
 @device_option
 @overwrite_option
+@cluster_option
 @quiet_option
 def match(
     features: Path | None,
@@ -106,6 +113,7 @@ def match(
     verify_max_error: float,
     device: str,
     overwrite: bool,
+    cluster: ClusterSpec | None,
     quiet: bool,
 ) -> None:
     """Mutual nearest-neighbour matching of FEATURES over image pairs."""
@@ -127,6 +135,8 @@ def match(
         usage_error("give an output: -o matches.h5 and/or --colmap-db db.db")
     if colmap_schema is not None and colmap_db is None:
         usage_error("--colmap-schema needs --colmap-db")
+    if cluster is not None and features is None:
+        usage_error("--cluster matches a features file: give FEATURES (from gift extract -o)")
     if output is not None and features is not None and output.resolve() == features.resolve():
         fail(f"{output}: the matches would overwrite the features; choose another -o")
     with contextlib.ExitStack() as stack:
@@ -164,9 +174,14 @@ def match(
                 options = VerificationOptions(verify_max_error)
                 sinks.append(ColmapMatchSink(colmap_db, counts, options))
             opened.pop_all()
-        report = match_pairs(
-            source, pair_list, sinks, config, resolve_device(device), progress=not quiet
-        )
+        run = match_pairs
+        if cluster is not None:
+            from ..cluster.driver import match_on_cluster
+
+            run = functools.partial(
+                match_on_cluster, cluster, output or colmap_db, overwrite=overwrite
+            )
+        report = run(source, pair_list, sinks, config, resolve_device(device), progress=not quiet)
     counts = report.num_matches
     logger.info(
         "matched %d pair(s) (median %d matches), skipped %d already done",

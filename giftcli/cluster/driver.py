@@ -1,0 +1,183 @@
+"""``gift extract --cluster`` and ``gift match --cluster``: plan, run, merge.
+
+Both take the sinks a single-machine run would write into (already opened, so the
+outputs' checks and locks are the usual ones) and end them the same way: closed after
+a complete run, aborted (keeping what is merged) after an error or an interrupt.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import torch
+
+from ..descriptors import LearnedDescriptor, SIFTDescriptor
+from ..detectors import DoGDetector, GridDetector
+from ..extraction import ExtractReport, FeatureSink, provenance
+from ..images import ImageError, list_images
+from ..match_features import H5FeatureSource, MatchReport, MatchSink, match_provenance
+from ..matching import MatchConfig
+from ..pairs import Pair, dedup_pairs
+from .engine import ClusterError, ClusterSpec, ShardRunner, connect
+from .merge import merge_features, merge_matches
+from .shards import Shard, ShardFolder, make_shards
+
+logger = logging.getLogger("giftcli")
+
+EXTRACT_SHARD_SIZE = 16
+"""Images per extraction task (about 10 s of work on one CPU core)."""
+MATCH_SHARD_SIZE = 500
+"""Pairs per matching task."""
+
+
+def _descriptor_device(descriptor: LearnedDescriptor | SIFTDescriptor) -> str:
+    if isinstance(descriptor, LearnedDescriptor):
+        return next(descriptor.model.parameters()).device.type
+    return "cpu"
+
+
+def extract_on_cluster(
+    spec: ClusterSpec,
+    work: Path,
+    image_dir: Path,
+    sink: FeatureSink,
+    detector: DoGDetector | GridDetector,
+    descriptor: LearnedDescriptor | SIFTDescriptor,
+    max_side: int | None = None,
+    image_list: Path | None = None,
+    progress: bool = False,
+    memory_budget: int | None = None,
+    *,
+    weights: Path | None = None,
+    overwrite: bool = False,
+    shard_size: int = EXTRACT_SHARD_SIZE,
+) -> ExtractReport:
+    """:func:`giftcli.extraction.extract_features` on the cluster ``spec``; closes the
+    sink (aborts it after an error or an interrupt).
+
+    ``work`` is the output whose ``.shards`` folder holds the shards; ``weights`` the
+    folder the descriptor was loaded from. Workers on the CPU default the memory budget
+    to the memory they have. An image that fails is in the report's ``failed``, also
+    when it made its task fail on every try.
+
+    Raises:
+        ImageError: ``image_dir`` holds no images (or the list names missing ones).
+        ClusterError: see :func:`.engine.connect` and :class:`.engine.ShardRunner`.
+    """
+    from .tasks import ExtractJob, extract_shard
+    from .workers import PLUGIN_NAME, DescriptorPlugin
+
+    image_dir = Path(image_dir).absolute()
+    report = ExtractReport()
+    try:
+        names = list_images(image_dir, image_list)
+        if not names:
+            raise ImageError(f"{image_dir}: no images found (looked for jpg, png, ppm, ...)")
+        done = sink.done_names()
+        report.skipped = [n for n in names if n in done]
+        attrs = provenance(detector, descriptor, max_side)
+        job = ExtractJob(str(image_dir), attrs, detector.config(), max_side, memory_budget)
+        folder = ShardFolder(work, attrs, overwrite)
+
+        def merge(shard: Shard, record: dict) -> None:
+            failed = record["failed"]
+            for name in shard.items:
+                if name in failed:
+                    report.failed[name] = failed[name]
+                    logger.error("%s", failed[name])
+            merged = [n for n in shard.items if n not in failed]
+            empty = merge_features(folder.files(shard).data, merged, sink)
+            report.done.extend(merged)
+            for name in empty:
+                report.empty.append(name)
+                logger.warning("%s: no keypoints found; stored empty arrays", image_dir / name)
+
+        try:
+            with connect(spec) as client:
+                device = _descriptor_device(descriptor)
+                client.register_plugin(
+                    DescriptorPlugin.of(descriptor, device, weights), name=PLUGIN_NAME
+                )
+                shards = make_shards(names, shard_size, done)
+                failed = ShardRunner(client, folder, extract_shard, job).run(
+                    shards, merge, progress, "extract"
+                )
+            for name, reason in failed.items():
+                report.failed[name] = f"{image_dir / name}: {reason}"
+                logger.error("%s", report.failed[name])
+        except BaseException:
+            folder.close(complete=False)
+            raise
+        folder.close(complete=True)
+    except BaseException:
+        sink.abort()
+        raise
+    sink.close()
+    return report
+
+
+def match_on_cluster(
+    spec: ClusterSpec,
+    work: Path,
+    source: H5FeatureSource,
+    pairs: list[Pair],
+    sinks: list[MatchSink],
+    config: MatchConfig | None = None,
+    device: torch.device | str = "cpu",
+    progress: bool = False,
+    *,
+    overwrite: bool = False,
+    shard_size: int = MATCH_SHARD_SIZE,
+) -> MatchReport:
+    """:func:`giftcli.match_features.match_pairs` on the cluster ``spec``: closes the
+    sinks after a complete run (which verifies a database's pairs), aborts them after an
+    error or an interrupt. ``work`` is the output whose ``.shards`` folder holds the
+    shards; workers match on ``device`` too.
+
+    Raises:
+        ClusterError: pairs that failed on every try (after the sinks are closed: the
+            rest is saved), and see :func:`.engine.connect`.
+    """
+    from .tasks import MatchJob, match_shard
+
+    config = config or MatchConfig()
+    pairs = dedup_pairs(pairs)
+    report = MatchReport()
+    try:
+        done = {p for p in pairs if all(s.is_done(*p) for s in sinks)}
+        report.skipped = len(done)
+        attrs = match_provenance(source.attrs, config)
+        job = MatchJob(str(source.path.absolute()), attrs, config, torch.device(device).type)
+        folder = ShardFolder(work, attrs, overwrite)
+
+        def merge(shard: Shard, record: dict) -> None:
+            report.num_matches.extend(
+                merge_matches(folder.files(shard).data, list(shard.items), sinks)
+            )
+            report.done += len(shard.items)
+
+        try:
+            with connect(spec) as client:
+                shards = make_shards(pairs, shard_size, done)
+                failed = ShardRunner(client, folder, match_shard, job).run(
+                    shards, merge, progress, "match"
+                )
+        except BaseException:
+            folder.close(complete=False)
+            raise
+        folder.close(complete=True)
+    except BaseException:
+        for sink in sinks:
+            sink.abort()
+        raise
+    for sink in sinks:
+        sink.close()
+    if failed:
+        for (name0, name1), reason in failed.items():
+            logger.error("pair (%s, %s): %s", name0, name1, reason)
+        raise ClusterError(
+            f"{len(failed)} pair(s) failed on the cluster; the others are saved, and a "
+            "rerun matches the failed ones again"
+        )
+    return report

@@ -1,0 +1,186 @@
+"""The Dask side: the cluster ``--cluster`` names, and running shard tasks on it.
+
+``local:N`` starts a local cluster of N worker processes (one compute thread each, as
+Dask sets them up) for the duration of the command; ``tcp://HOST:PORT`` connects to an
+existing scheduler, whatever started it (``dask scheduler`` and ``dask worker``, or
+Dask's SLURM / Kubernetes deployments).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import re
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+from ..errors import GiftError
+from ..progress import progress_bar
+from .shards import Shard, ShardFolder
+
+logger = logging.getLogger("giftcli")
+
+RETRIES = 2
+"""Times a failed shard task is run again before it counts as failed (a task whose
+worker dies is rerun elsewhere by Dask itself, up to its ``allowed-failures``)."""
+
+
+class ClusterError(GiftError, RuntimeError):
+    """A cluster that cannot be used, or shards that cannot be; the message says why."""
+
+
+@dataclass(frozen=True)
+class ClusterSpec:
+    """Where to run: ``workers`` local processes, or the scheduler at ``address``."""
+
+    workers: int | None = None
+    address: str | None = None
+
+    @classmethod
+    def parse(cls, text: str) -> ClusterSpec:
+        """``local:N`` or ``tcp://HOST:PORT``.
+
+        Raises:
+            ValueError: anything else (the message says what is expected).
+        """
+        local = re.fullmatch(r"local:(\d+)", text)
+        if local and int(local.group(1)) > 0:
+            return cls(workers=int(local.group(1)))
+        if re.fullmatch(r"(tcp|tls)://[^\s:/]+:\d+", text):
+            return cls(address=text)
+        raise ValueError(
+            f"{text!r}: expected local:N (N worker processes on this machine) or "
+            "tcp://HOST:PORT (a running Dask scheduler)"
+        )
+
+    def __str__(self) -> str:
+        return self.address or f"local:{self.workers}"
+
+
+@contextlib.contextmanager
+def connect(spec: ClusterSpec) -> Iterator:
+    """A ``distributed.Client`` of the cluster ``spec`` names (a local one is shut down
+    on leaving).
+
+    Raises:
+        ClusterError: Dask is not installed, or no scheduler answers at the address.
+    """
+    try:
+        import distributed
+    except ImportError as e:
+        raise ClusterError(
+            f"--cluster {spec}: needs Dask, which is not installed: pip install 'gift[cluster]'"
+        ) from e
+    if spec.workers is not None:
+        with (
+            distributed.LocalCluster(
+                n_workers=spec.workers,
+                threads_per_worker=1,
+                processes=True,
+                host="127.0.0.1",
+                dashboard_address=None,
+                silence_logs=logging.ERROR,
+            ) as cluster,
+            distributed.Client(cluster) as client,
+        ):
+            yield client
+        return
+    try:
+        client = distributed.Client(spec.address, timeout="20s")
+    except OSError as e:
+        raise ClusterError(f"--cluster {spec}: no Dask scheduler answers there ({e})") from e
+    with client:
+        yield client
+
+
+def _reason(error: Exception) -> str:
+    from distributed import KilledWorker
+
+    if isinstance(error, KilledWorker):
+        return "its worker died on every try (out of memory, or a crash in a library?)"
+    return f"failed on every try ({type(error).__name__}: {error})"
+
+
+class ShardRunner:
+    """Runs ``task(job, folder, shard)`` for shards on a Dask client and hands each
+    finished shard's record to ``merge(shard, record)``, in plan order.
+
+    All shards are submitted at once, earlier ones first. A shard that a previous run
+    finished is merged without running it again. A task that raises is retried
+    (:data:`RETRIES`); one that still fails is split into single items, each run
+    alone, and an item that fails on its own is reported, not raised. A
+    :class:`~giftcli.errors.GiftError` (unusable weights, an unwritable shard folder)
+    stops the run: it would fail every shard alike.
+    """
+
+    def __init__(self, client, folder: ShardFolder, task: Callable, job) -> None:
+        self.client, self.folder, self.task, self.job = client, folder, task, job
+        self.futures: dict[str, object] = {}
+        self.failed: dict = {}
+
+    def _submit(self, shard: Shard, priority: int) -> None:
+        if self.folder.files(shard).read_record() is None:
+            self.futures[shard.id] = self.client.submit(
+                self.task,
+                self.job,
+                self.folder.path,
+                shard,
+                retries=RETRIES,
+                pure=False,
+                priority=priority,
+            )
+
+    def run(
+        self,
+        shards: list[Shard],
+        merge: Callable[[Shard, dict], None],
+        progress: bool = False,
+        label: str = "shards",
+    ) -> dict:
+        """Run and merge every shard; returns ``{item: reason}`` of the items that failed."""
+        resumed = sum(self.folder.files(s).read_record() is not None for s in shards)
+        if resumed:
+            logger.info("%d finished shard(s) of an earlier run found, merging them", resumed)
+        try:
+            for index, shard in enumerate(shards):
+                self._submit(shard, -index)
+            with progress_bar(shards, label, progress and bool(shards)) as bar:
+                for shard in bar:
+                    self._finish(shard, merge)
+        finally:
+            self.client.cancel(list(self.futures.values()))
+        return self.failed
+
+    def _finish(self, shard: Shard, merge: Callable[[Shard, dict], None]) -> None:
+        files = self.folder.files(shard)
+        future = self.futures.pop(shard.id, None)
+        if future is not None:
+            try:
+                future.result()
+            except GiftError:
+                raise
+            except Exception as e:  # noqa: BLE001 - a task's own failure, reported below
+                if len(shard.items) == 1:
+                    self.failed[shard.items[0]] = _reason(e)
+                    return
+                logger.warning(
+                    "a shard of %d (from %s) %s; running its items one by one",
+                    len(shard.items),
+                    shard.items[0],
+                    _reason(e),
+                )
+                singles = shard.split()
+                for single in singles:
+                    self._submit(single, 1)
+                for single in singles:
+                    self._finish(single, merge)
+                return
+        record = files.read_record()
+        if record is None:
+            raise ClusterError(
+                f"{files.record}: a worker finished this shard, but this machine does not "
+                "see its files; the output's folder must be on a filesystem that the "
+                "workers share, at the same path"
+            )
+        merge(shard, record)
+        files.remove()

@@ -1,0 +1,80 @@
+"""The shard tasks that run on the workers: each writes its shard's files and record.
+
+They call the single-machine functions on the shard: :func:`giftcli.extraction.
+extract_features` (bad images recorded, not raised) and :func:`giftcli.match_features.
+match_pairs`, each into a :class:`giftcli.h5io.StagedH5Writer`-backed sink, so a task
+rerun after its worker died resumes inside the shard.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..detectors import make_detector
+from ..extraction import H5FeatureSink, extract_features, provenance
+from ..match_features import H5FeatureSource, H5MatchSink, match_pairs
+from ..matching import MatchConfig
+from .engine import ClusterError
+from .shards import Shard, ShardFiles
+from .workers import worker_descriptor
+
+
+@dataclass(frozen=True)
+class ExtractJob:
+    """What every extraction shard shares."""
+
+    image_dir: str
+    attrs: dict
+    detector: dict  # the detector's config(): make_detector's arguments
+    max_side: int | None
+    memory_budget: int | None
+
+
+@dataclass(frozen=True)
+class MatchJob:
+    """What every matching shard shares."""
+
+    features: str
+    attrs: dict
+    config: MatchConfig
+    device: str
+
+
+def extract_shard(job: ExtractJob, folder: Path, shard: Shard) -> None:
+    """Extract the shard's images into its files.
+
+    Raises:
+        ClusterError: this worker would describe otherwise than the driver said.
+    """
+    files = ShardFiles(Path(folder), shard.id)
+    detector, descriptor = make_detector(**job.detector), worker_descriptor()
+    here = provenance(detector, descriptor, job.max_side)
+    if here != job.attrs:
+        differ = ", ".join(
+            f"{k}={here.get(k)!r} vs {job.attrs.get(k)!r}"
+            for k in sorted(here.keys() | job.attrs.keys())
+            if here.get(k) != job.attrs.get(k)
+        )
+        raise ClusterError(f"a worker would describe otherwise than the driver: {differ}")
+    files.listing.write_text("".join(f"{name}\n" for name in shard.items))
+    report = extract_features(
+        Path(job.image_dir),
+        H5FeatureSink(files.data, job.attrs),
+        detector,
+        descriptor,
+        job.max_side,
+        files.listing,
+        memory_budget=job.memory_budget,
+    )
+    files.write_record({"failed": report.failed})
+
+
+def match_shard(job: MatchJob, folder: Path, shard: Shard) -> None:
+    """Match the shard's pairs into its files."""
+    files = ShardFiles(Path(folder), shard.id)
+    sink = H5MatchSink(files.data, job.attrs)
+    match_pairs(
+        H5FeatureSource(Path(job.features)), list(shard.items), [sink], job.config, job.device
+    )
+    files.write_record({})

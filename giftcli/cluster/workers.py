@@ -1,0 +1,104 @@
+"""The descriptor on every worker, from weights sent once per worker.
+
+:class:`DescriptorPlugin` carries the weights file and its manifest entry (not a path:
+workers need not see the driver's weights folder). Dask hands it to every worker that
+joins the cluster, restarted ones included; each loads the model through
+:func:`giftcli.descriptors.make_descriptor`, which checks the file's sha256 against the
+manifest entry there, and the plugin checks that it is the sha256 the driver loaded.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+
+from distributed import WorkerPlugin, get_worker
+
+from .. import __version__
+from ..descriptors import LearnedDescriptor, SIFTDescriptor, make_descriptor
+from ..weights import WeightsError, read_manifest, sha256_file, weights_dir
+from .engine import ClusterError
+
+PLUGIN_NAME = "gift-descriptor"
+
+
+class DescriptorPlugin(WorkerPlugin):
+    """Builds the driver's descriptor on a worker (see module doc)."""
+
+    def __init__(
+        self,
+        name: str,
+        device: str,
+        precision: str,
+        sha256: str,
+        entry: dict | None = None,
+        weights: bytes | None = None,
+    ) -> None:
+        self.name, self.device, self.precision, self.sha256 = name, device, precision, sha256
+        self.entry, self.weights = entry, weights
+        self.gift_version = __version__
+        self._descriptor: LearnedDescriptor | SIFTDescriptor | None = None
+
+    @classmethod
+    def of(
+        cls, descriptor: LearnedDescriptor | SIFTDescriptor, device: str, weights: Path | None
+    ) -> DescriptorPlugin:
+        """The plugin for a descriptor the driver built from the folder ``weights``
+        (default: :func:`giftcli.weights.weights_dir`).
+
+        Raises:
+            WeightsError: the weights file changed since the driver loaded it.
+        """
+        if not isinstance(descriptor, LearnedDescriptor):
+            return cls(descriptor.name, device, descriptor.precision, descriptor.sha256)
+        directory = weights or weights_dir()
+        entry = read_manifest(directory)[descriptor.name]
+        path = directory / entry["file"]
+        if sha256_file(path) != descriptor.sha256:
+            raise WeightsError(f"{path}: changed since it was loaded; run the command again")
+        return cls(
+            descriptor.name,
+            device,
+            descriptor.precision,
+            descriptor.sha256,
+            entry,
+            path.read_bytes(),
+        )
+
+    def setup(self, worker=None) -> None:
+        self.descriptor()
+
+    def descriptor(self) -> LearnedDescriptor | SIFTDescriptor:
+        """The descriptor, built on the first call.
+
+        Raises:
+            ClusterError: the worker has another gift version than the driver.
+            WeightsError: the weights do not load, or have another sha256.
+        """
+        if self._descriptor is not None:
+            return self._descriptor
+        if self.gift_version != __version__:
+            raise ClusterError(
+                f"a worker runs gift {__version__}, the driver gift {self.gift_version}: "
+                "install the same version on every machine of the cluster"
+            )
+        with tempfile.TemporaryDirectory(prefix="gift-weights-") as folder:
+            directory = None
+            if self.entry is not None:
+                directory = Path(folder)
+                (directory / "manifest.json").write_text(json.dumps({self.name: self.entry}))
+                (directory / self.entry["file"]).write_bytes(self.weights)
+            descriptor = make_descriptor(self.name, self.device, directory, self.precision)
+        if descriptor.sha256 != self.sha256:
+            raise WeightsError(
+                f"{self.name}: a worker loaded weights with sha256 {descriptor.sha256}, "
+                f"not the driver's {self.sha256}"
+            )
+        self._descriptor = descriptor
+        return descriptor
+
+
+def worker_descriptor() -> LearnedDescriptor | SIFTDescriptor:
+    """The descriptor of the worker this task runs on."""
+    return get_worker().plugins[PLUGIN_NAME].descriptor()
