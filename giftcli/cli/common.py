@@ -124,6 +124,11 @@ cluster_option = click.option(
     help="run on a Dask cluster: N local worker processes, or the scheduler at that "
     "address (needs gift[cluster]; see docs/usage.md, Large collections)",
 )
+shard_size_option = click.option(
+    "--shard-size",
+    type=click.IntRange(min=1),
+    help="with --cluster: images (extract, default 16) or pairs (match, default 500) per task",
+)
 
 
 def load_descriptors(

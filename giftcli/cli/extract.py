@@ -21,6 +21,7 @@ from .common import (
     precision_option,
     quiet_option,
     setup_logging,
+    shard_size_option,
     usage_error,
 )
 
@@ -89,6 +90,7 @@ from .common import (
 @precision_option
 @click.option("--overwrite", is_flag=True, help="recompute every image, replace the output")
 @cluster_option
+@shard_size_option
 @quiet_option
 def extract(
     image_dir: Path,
@@ -107,6 +109,7 @@ def extract(
     precision: str,
     overwrite: bool,
     cluster: ClusterSpec | None,
+    shard_size: int | None,
     quiet: bool,
 ) -> None:
     """Detect keypoints and describe them for every image under IMAGE_DIR."""
@@ -121,6 +124,8 @@ def extract(
         usage_error("give an output: -o feats.h5 and/or --colmap-db db.db")
     if colmap_schema is not None and colmap_db is None:
         usage_error("--colmap-schema needs --colmap-db")
+    if shard_size is not None and cluster is None:
+        usage_error("--shard-size needs --cluster")
     det = make_detector(detector, max_keypoints=max_keypoints, grid_step=grid_step)
     desc = make_descriptor(descriptor, resolve_device(device), weights, precision)
     attrs = provenance(det, desc, resize_max)
@@ -147,7 +152,12 @@ def extract(
 
             work = output or colmap_db
             run = functools.partial(
-                extract_on_cluster, cluster, work, weights=weights, overwrite=overwrite
+                extract_on_cluster,
+                cluster,
+                work,
+                weights=weights,
+                overwrite=overwrite,
+                shard_size=shard_size,
             )
         report = run(image_dir, sink, det, desc, resize_max, image_list, not quiet, budget)
     logger.info(

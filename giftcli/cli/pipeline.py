@@ -22,6 +22,7 @@ from .common import (
     precision_option,
     quiet_option,
     setup_logging,
+    shard_size_option,
     usage_error,
 )
 
@@ -100,6 +101,7 @@ def pairs(source: Path, output: Path, exhaustive: bool, sequential: int | None, 
 @device_option
 @overwrite_option
 @cluster_option
+@shard_size_option
 @quiet_option
 def match(
     features: Path | None,
@@ -114,6 +116,7 @@ def match(
     device: str,
     overwrite: bool,
     cluster: ClusterSpec | None,
+    shard_size: int | None,
     quiet: bool,
 ) -> None:
     """Mutual nearest-neighbour matching of FEATURES over image pairs."""
@@ -135,6 +138,8 @@ def match(
         usage_error("give an output: -o matches.h5 and/or --colmap-db db.db")
     if colmap_schema is not None and colmap_db is None:
         usage_error("--colmap-schema needs --colmap-db")
+    if shard_size is not None and cluster is None:
+        usage_error("--shard-size needs --cluster")
     if cluster is not None and features is None:
         usage_error("--cluster matches a features file: give FEATURES (from gift extract -o)")
     if output is not None and features is not None and output.resolve() == features.resolve():
@@ -179,7 +184,11 @@ def match(
             from ..cluster.driver import match_on_cluster
 
             run = functools.partial(
-                match_on_cluster, cluster, output or colmap_db, overwrite=overwrite
+                match_on_cluster,
+                cluster,
+                output or colmap_db,
+                overwrite=overwrite,
+                shard_size=shard_size,
             )
         report = run(source, pair_list, sinks, config, resolve_device(device), progress=not quiet)
     counts = report.num_matches

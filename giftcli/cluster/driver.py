@@ -19,9 +19,9 @@ from ..images import ImageError, list_images
 from ..match_features import H5FeatureSource, MatchReport, MatchSink, match_provenance
 from ..matching import MatchConfig
 from ..pairs import Pair, dedup_pairs
-from .engine import ClusterError, ClusterSpec, ShardRunner, connect
+from .engine import ClusterError, ClusterSpec, require_dask, run_shards
 from .merge import merge_features, merge_matches
-from .shards import Shard, ShardFolder, make_shards
+from .shards import Shard, make_shards
 
 logger = logging.getLogger("giftcli")
 
@@ -51,7 +51,7 @@ def extract_on_cluster(
     *,
     weights: Path | None = None,
     overwrite: bool = False,
-    shard_size: int = EXTRACT_SHARD_SIZE,
+    shard_size: int | None = None,
 ) -> ExtractReport:
     """:func:`giftcli.extraction.extract_features` on the cluster ``spec``; closes the
     sink (aborts it after an error or an interrupt).
@@ -65,8 +65,9 @@ def extract_on_cluster(
         ImageError: ``image_dir`` holds no images (or the list names missing ones).
         ClusterError: see :func:`.engine.connect` and :class:`.engine.ShardRunner`.
     """
+    require_dask(spec)
     from .tasks import ExtractJob, extract_shard
-    from .workers import PLUGIN_NAME, DescriptorPlugin
+    from .workers import DescriptorPlugin
 
     image_dir = Path(image_dir).absolute()
     report = ExtractReport()
@@ -78,38 +79,38 @@ def extract_on_cluster(
         report.skipped = [n for n in names if n in done]
         attrs = provenance(detector, descriptor, max_side)
         job = ExtractJob(str(image_dir), attrs, detector.config(), max_side, memory_budget)
-        folder = ShardFolder(work, attrs, overwrite)
 
-        def merge(shard: Shard, record: dict) -> None:
+        def merge(shard: Shard, record: dict, data: Path) -> None:
             failed = record["failed"]
             for name in shard.items:
                 if name in failed:
                     report.failed[name] = failed[name]
                     logger.error("%s", failed[name])
             merged = [n for n in shard.items if n not in failed]
-            empty = merge_features(folder.files(shard).data, merged, sink)
+            empty = merge_features(data, merged, sink)
             report.done.extend(merged)
             for name in empty:
                 report.empty.append(name)
                 logger.warning("%s: no keypoints found; stored empty arrays", image_dir / name)
 
-        try:
-            with connect(spec) as client:
-                device = _descriptor_device(descriptor)
-                client.register_plugin(
-                    DescriptorPlugin.of(descriptor, device, weights), name=PLUGIN_NAME
-                )
-                shards = make_shards(names, shard_size, done)
-                failed = ShardRunner(client, folder, extract_shard, job).run(
-                    shards, merge, progress, "extract"
-                )
-            for name, reason in failed.items():
-                report.failed[name] = f"{image_dir / name}: {reason}"
-                logger.error("%s", report.failed[name])
-        except BaseException:
-            folder.close(complete=False)
-            raise
-        folder.close(complete=True)
+        plugin = DescriptorPlugin.of(descriptor, _descriptor_device(descriptor), weights)
+        shards = make_shards(names, shard_size or EXTRACT_SHARD_SIZE, done)
+        failed = run_shards(
+            spec,
+            work,
+            attrs,
+            extract_shard,
+            job,
+            shards,
+            merge,
+            plugin=plugin,
+            overwrite=overwrite,
+            progress=progress,
+            label="extract",
+        )
+        for name, reason in failed.items():
+            report.failed[name] = f"{image_dir / name}: {reason}"
+            logger.error("%s", report.failed[name])
     except BaseException:
         sink.abort()
         raise
@@ -128,7 +129,7 @@ def match_on_cluster(
     progress: bool = False,
     *,
     overwrite: bool = False,
-    shard_size: int = MATCH_SHARD_SIZE,
+    shard_size: int | None = None,
 ) -> MatchReport:
     """:func:`giftcli.match_features.match_pairs` on the cluster ``spec``: closes the
     sinks after a complete run (which verifies a database's pairs), aborts them after an
@@ -139,6 +140,7 @@ def match_on_cluster(
         ClusterError: pairs that failed on every try (after the sinks are closed: the
             rest is saved), and see :func:`.engine.connect`.
     """
+    require_dask(spec)
     from .tasks import MatchJob, match_shard
 
     config = config or MatchConfig()
@@ -149,24 +151,24 @@ def match_on_cluster(
         report.skipped = len(done)
         attrs = match_provenance(source.attrs, config)
         job = MatchJob(str(source.path.absolute()), attrs, config, torch.device(device).type)
-        folder = ShardFolder(work, attrs, overwrite)
 
-        def merge(shard: Shard, record: dict) -> None:
-            report.num_matches.extend(
-                merge_matches(folder.files(shard).data, list(shard.items), sinks)
-            )
+        def merge(shard: Shard, record: dict, data: Path) -> None:
+            report.num_matches.extend(merge_matches(data, list(shard.items), sinks))
             report.done += len(shard.items)
 
-        try:
-            with connect(spec) as client:
-                shards = make_shards(pairs, shard_size, done)
-                failed = ShardRunner(client, folder, match_shard, job).run(
-                    shards, merge, progress, "match"
-                )
-        except BaseException:
-            folder.close(complete=False)
-            raise
-        folder.close(complete=True)
+        shards = make_shards(pairs, shard_size or MATCH_SHARD_SIZE, done)
+        failed = run_shards(
+            spec,
+            work,
+            attrs,
+            match_shard,
+            job,
+            shards,
+            merge,
+            overwrite=overwrite,
+            progress=progress,
+            label="match",
+        )
     except BaseException:
         for sink in sinks:
             sink.abort()

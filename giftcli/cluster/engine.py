@@ -13,6 +13,7 @@ import logging
 import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 from ..errors import GiftError
 from ..progress import progress_bar
@@ -57,6 +58,21 @@ class ClusterSpec:
         return self.address or f"local:{self.workers}"
 
 
+def require_dask(spec: ClusterSpec):
+    """The ``distributed`` module.
+
+    Raises:
+        ClusterError: Dask is not installed.
+    """
+    try:
+        import distributed
+    except ImportError as e:
+        raise ClusterError(
+            f"--cluster {spec}: needs Dask, which is not installed: pip install 'gift[cluster]'"
+        ) from e
+    return distributed
+
+
 @contextlib.contextmanager
 def connect(spec: ClusterSpec) -> Iterator:
     """A ``distributed.Client`` of the cluster ``spec`` names (a local one is shut down
@@ -65,12 +81,7 @@ def connect(spec: ClusterSpec) -> Iterator:
     Raises:
         ClusterError: Dask is not installed, or no scheduler answers at the address.
     """
-    try:
-        import distributed
-    except ImportError as e:
-        raise ClusterError(
-            f"--cluster {spec}: needs Dask, which is not installed: pip install 'gift[cluster]'"
-        ) from e
+    distributed = require_dask(spec)
     if spec.workers is not None:
         with (
             distributed.LocalCluster(
@@ -101,9 +112,48 @@ def _reason(error: Exception) -> str:
     return f"failed on every try ({type(error).__name__}: {error})"
 
 
+Merge = Callable[[Shard, dict, Path], None]
+"""``merge(shard, record, data)``: put a finished shard (its record, its data file)
+into the outputs."""
+
+
+def run_shards(
+    spec: ClusterSpec,
+    work: Path,
+    attrs: dict,
+    task: Callable,
+    job: object,
+    shards: list[Shard],
+    merge: Merge,
+    *,
+    plugin: object | None = None,
+    overwrite: bool = False,
+    progress: bool = False,
+    label: str = "shards",
+) -> dict:
+    """Run ``shards`` on the cluster ``spec`` with their files in the :class:`ShardFolder`
+    of ``work`` (made for ``attrs``), after sending ``plugin`` (a ``WorkerPlugin``
+    named by its ``NAME``) to the workers; see :class:`ShardRunner`.
+
+    Returns:
+        ``{item: reason}`` of the items that failed.
+    """
+    with connect(spec) as client:
+        if plugin is not None:
+            client.register_plugin(plugin, name=plugin.NAME)
+        folder = ShardFolder(work, attrs, overwrite)
+        try:
+            failed = ShardRunner(client, folder, task, job).run(shards, merge, progress, label)
+        except BaseException:
+            folder.close(complete=False)
+            raise
+        folder.close(complete=True)
+    return failed
+
+
 class ShardRunner:
     """Runs ``task(job, folder, shard)`` for shards on a Dask client and hands each
-    finished shard's record to ``merge(shard, record)``, in plan order.
+    finished shard to ``merge``, in plan order.
 
     All shards are submitted at once, earlier ones first. A shard that a previous run
     finished is merged without running it again. A task that raises is retried
@@ -133,7 +183,7 @@ class ShardRunner:
     def run(
         self,
         shards: list[Shard],
-        merge: Callable[[Shard, dict], None],
+        merge: Merge,
         progress: bool = False,
         label: str = "shards",
     ) -> dict:
@@ -151,7 +201,7 @@ class ShardRunner:
             self.client.cancel(list(self.futures.values()))
         return self.failed
 
-    def _finish(self, shard: Shard, merge: Callable[[Shard, dict], None]) -> None:
+    def _finish(self, shard: Shard, merge: Merge) -> None:
         files = self.folder.files(shard)
         future = self.futures.pop(shard.id, None)
         if future is not None:
@@ -182,5 +232,5 @@ class ShardRunner:
                 "see its files; the output's folder must be on a filesystem that the "
                 "workers share, at the same path"
             )
-        merge(shard, record)
+        merge(shard, record, files.data)
         files.remove()

@@ -8,16 +8,42 @@ rerun after its worker died resumes inside the shard.
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 from ..detectors import make_detector
 from ..extraction import H5FeatureSink, extract_features, provenance
+from ..locking import OutputBusyError
 from ..match_features import H5FeatureSource, H5MatchSink, match_pairs
 from ..matching import MatchConfig
 from .engine import ClusterError
 from .shards import Shard, ShardFiles
 from .workers import worker_descriptor
+
+T = TypeVar("T")
+
+BUSY_WAIT_S = 600.0
+"""How long a task waits for a shard that another task still writes."""
+
+
+def _when_free(open_sink: Callable[[], T]) -> T:
+    """``open_sink()`` once no other task writes the shard: one of a driver that died
+    may still run (its lock goes when it ends, killed or not).
+
+    Raises:
+        OutputBusyError: still written after :data:`BUSY_WAIT_S`.
+    """
+    deadline = time.monotonic() + BUSY_WAIT_S
+    while True:
+        try:
+            return open_sink()
+        except OutputBusyError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
 
 
 @dataclass(frozen=True)
@@ -57,10 +83,11 @@ def extract_shard(job: ExtractJob, folder: Path, shard: Shard) -> None:
             if here.get(k) != job.attrs.get(k)
         )
         raise ClusterError(f"a worker would describe otherwise than the driver: {differ}")
+    sink = _when_free(lambda: H5FeatureSink(files.data, job.attrs))
     files.listing.write_text("".join(f"{name}\n" for name in shard.items))
     report = extract_features(
         Path(job.image_dir),
-        H5FeatureSink(files.data, job.attrs),
+        sink,
         detector,
         descriptor,
         job.max_side,
@@ -73,7 +100,7 @@ def extract_shard(job: ExtractJob, folder: Path, shard: Shard) -> None:
 def match_shard(job: MatchJob, folder: Path, shard: Shard) -> None:
     """Match the shard's pairs into its files."""
     files = ShardFiles(Path(folder), shard.id)
-    sink = H5MatchSink(files.data, job.attrs)
+    sink = _when_free(lambda: H5MatchSink(files.data, job.attrs))
     match_pairs(
         H5FeatureSource(Path(job.features)), list(shard.items), [sink], job.config, job.device
     )

@@ -20,11 +20,11 @@ from ..descriptors import LearnedDescriptor, SIFTDescriptor, make_descriptor
 from ..weights import WeightsError, read_manifest, sha256_file, weights_dir
 from .engine import ClusterError
 
-PLUGIN_NAME = "gift-descriptor"
-
 
 class DescriptorPlugin(WorkerPlugin):
     """Builds the driver's descriptor on a worker (see module doc)."""
+
+    NAME = "gift-descriptor"
 
     def __init__(
         self,
@@ -101,4 +101,4 @@ class DescriptorPlugin(WorkerPlugin):
 
 def worker_descriptor() -> LearnedDescriptor | SIFTDescriptor:
     """The descriptor of the worker this task runs on."""
-    return get_worker().plugins[PLUGIN_NAME].descriptor()
+    return get_worker().plugins[DescriptorPlugin.NAME].descriptor()

@@ -1,0 +1,316 @@
+"""``--cluster``: extraction and matching on a local Dask cluster of 2 workers give what
+a single-machine run gives, also when a worker or the driver is killed mid-run."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import re
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import distributed
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from conftest import make_texture, write_bad_images, write_image
+
+from giftcli.cli import cli
+from giftcli.cluster.driver import extract_on_cluster
+from giftcli.cluster.engine import ClusterError, ClusterSpec, connect
+from giftcli.cluster.shards import Shard, make_shards
+from giftcli.cluster.workers import DescriptorPlugin
+from giftcli.descriptors import make_descriptor
+from giftcli.detectors import make_detector
+from giftcli.extraction import H5FeatureSink, provenance
+from giftcli.h5io import list_h5_names, read_attrs, read_features, read_matches
+from giftcli.weights import WeightsError, read_manifest
+
+DATA = Path(__file__).parent / "data"
+SETTINGS = ["--max-keypoints", "60", "--resize-max", "240", "--precision", "fp32"]
+GIFT = [sys.executable, "-m", "giftcli"]
+
+
+@pytest.fixture(scope="module")
+def collection(tmp_path_factory) -> Path:
+    """The test images (tests/data) and 8 small textures."""
+    root = tmp_path_factory.mktemp("collection") / "images"
+    for i in range(8):
+        write_image(root / f"tex/{i:02d}.png", make_texture(90, 120, seed=20 + i))
+    shutil.copytree(DATA / "rot90", root / "rot90", ignore=shutil.ignore_patterns("H_*"))
+    return root
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A local cluster of 2 worker processes, as ``--cluster tcp://...`` reaches one."""
+    with (
+        distributed.LocalCluster(
+            n_workers=2,
+            threads_per_worker=1,
+            host="127.0.0.1",
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        ) as local,
+        distributed.Client(local) as client,
+    ):
+        yield local.scheduler_address, client
+
+
+def gift(*args) -> None:
+    result = CliRunner().invoke(cli, [str(a) for a in args])
+    assert result.exit_code == 0, result.output
+
+
+def assert_same_features(path: Path, reference: Path) -> None:
+    assert list_h5_names(path) == list_h5_names(reference)
+    assert read_attrs(path) == read_attrs(reference)
+    for name in list_h5_names(reference):
+        got, want = read_features(path, name), read_features(reference, name)
+        assert len(want.keypoints) > 0
+        np.testing.assert_array_equal(got.keypoints, want.keypoints)
+        np.testing.assert_array_equal(got.scores, want.scores)
+        np.testing.assert_array_equal(got.image_size, want.image_size)
+        np.testing.assert_allclose(got.descriptors, want.descriptors, atol=1e-5)
+
+
+def table_rows(database: Path, table: str) -> list[tuple]:
+    with contextlib.closing(sqlite3.connect(database)) as con:
+        return con.execute(f"SELECT * FROM {table} ORDER BY 1").fetchall()
+
+
+@pytest.fixture(scope="module")
+def reference(collection, random_weights_dir, tmp_path_factory) -> Path:
+    """Single-machine features of ``collection`` (gift, seeded random weights)."""
+    out = tmp_path_factory.mktemp("reference") / "features.h5"
+    gift("extract", collection, "-o", out, "--weights", random_weights_dir, *SETTINGS, "-q")
+    return out
+
+
+def extract_api(collection, out, weights_dir, spec, shard_size=2) -> object:
+    detector = make_detector("dog", max_keypoints=60)
+    descriptor = make_descriptor("gift", "cpu", weights_dir, "fp32")
+    sink = H5FeatureSink(out, provenance(detector, descriptor, 240))
+    return extract_on_cluster(
+        spec, out, collection, sink, detector, descriptor, 240,
+        weights=weights_dir, shard_size=shard_size,
+    )  # fmt: skip
+
+
+# --- same results as one machine --------------------------------------------------------
+
+
+def test_local_cluster_extracts_and_matches_as_one_machine(
+    collection, reference, random_weights_dir, tmp_path
+):
+    weights = ["--weights", random_weights_dir]
+    one, two = tmp_path / "one", tmp_path / "two"
+    gift("extract", collection, "--colmap-db", one / "db.db", *weights, *SETTINGS, "-q")
+    gift("match", reference, "-o", one / "matches.h5", "--colmap-db", one / "db.db", "-q")
+    gift(
+        "extract", collection, "-o", two / "features.h5", "--colmap-db", two / "db.db",
+        *weights, *SETTINGS, "-q", "--cluster", "local:2",
+    )  # fmt: skip
+    assert_same_features(two / "features.h5", reference)
+    gift(
+        "match", two / "features.h5", "-o", two / "matches.h5", "--colmap-db", two / "db.db",
+        "-q", "--cluster", "local:2",
+    )  # fmt: skip
+    names = list_h5_names(reference)
+    assert read_attrs(two / "matches.h5") == read_attrs(one / "matches.h5")
+    for i, name0 in enumerate(names):
+        for name1 in names[i + 1 :]:
+            got = read_matches(two / "matches.h5", name0, name1)
+            want = read_matches(one / "matches.h5", name0, name1)
+            np.testing.assert_array_equal(got[0], want[0])
+            np.testing.assert_allclose(got[1], want[1], atol=1e-6)
+    for table in ("cameras", "images", "keypoints", "matches", "two_view_geometries"):
+        assert table_rows(two / "db.db", table) == table_rows(one / "db.db", table), table
+    assert [len(r) for r in table_rows(one / "db.db", "images")] != []
+    assert sorted(p.name for p in two.iterdir()) == ["db.db", "features.h5", "matches.h5"]
+
+
+# --- faults -------------------------------------------------------------------------------
+
+
+def test_a_killed_worker_loses_only_its_task(
+    cluster, collection, reference, random_weights_dir, tmp_path
+):
+    address, client = cluster
+    out = tmp_path / "features.h5"
+    pids = client.run(os.getpid)  # {worker address: pid}
+    merged_at_kill: list[Path] = []
+
+    def kill_mid_run() -> None:  # a worker with a task, once a first shard is merged
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            merged = list(out.with_name("features.h5.staging").glob("*.npz"))
+            busy = [address for address, keys in client.processing().items() if keys]
+            if merged and busy:
+                merged_at_kill.extend(merged)
+                os.kill(pids[busy[0]], signal.SIGKILL)
+                return
+            time.sleep(0.005)
+
+    killer = threading.Thread(target=kill_mid_run)
+    killer.start()
+    report = extract_api(collection, out, random_weights_dir, ClusterSpec(address=address))
+    killer.join()
+    assert 0 < len(merged_at_kill) < len(list_h5_names(reference))
+    assert not set(pids.values()) <= set(client.run(os.getpid).values())  # one was replaced
+    assert report.failed == {}
+    assert_same_features(out, reference)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["features.h5"]
+
+
+def test_a_killed_driver_resumes_from_the_finished_shards(
+    cluster, collection, reference, random_weights_dir, tmp_path
+):
+    address, _ = cluster
+    out = tmp_path / "features.h5"
+    shards = out.with_name("features.h5.shards")
+    args = [*GIFT, "extract", collection, "-o", out, "--weights", random_weights_dir, *SETTINGS]
+    args = [str(a) for a in (*args, "--shard-size", 2, "--cluster", address)]
+    records = lambda: {p.stem for p in shards.glob("*.json")} - {"plan"}  # noqa: E731
+    driver = subprocess.Popen([*args, "-q"], stderr=subprocess.PIPE)
+    try:  # stopped once it merged a shard, killed once the workers finished two more
+        deadline = time.monotonic() + 120
+        while not list(out.with_name("features.h5.staging").glob("*.npz")):
+            assert driver.poll() is None and time.monotonic() < deadline
+            time.sleep(0.005)
+        driver.send_signal(signal.SIGSTOP)
+        while len(records()) < 2:
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        driver.send_signal(signal.SIGKILL)
+    finally:
+        driver.kill()
+        driver.wait()
+    assert driver.returncode == -signal.SIGKILL
+    finished = records()
+    rerun = subprocess.run(args, capture_output=True, text=True)
+    assert rerun.returncode == 0, rerun.stderr
+    found = re.search(r"(\d+) finished shard\(s\) of an earlier run found", rerun.stderr)
+    assert found and int(found.group(1)) >= len(finished) >= 2  # (the dead driver's tasks go on)
+    assert_same_features(out, reference)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["features.h5"]
+
+
+def test_bad_images_are_reported_by_name_and_the_rest_is_done(
+    cluster, collection, random_weights_dir, tmp_path
+):
+    address, _ = cluster
+    root = tmp_path / "images"
+    shutil.copytree(collection / "tex", root)
+    expected = write_bad_images(root)
+    out = tmp_path / "features.h5"
+    result = CliRunner().invoke(
+        cli,
+        [
+            "extract", str(root), "-o", str(out), "--weights", str(random_weights_dir),
+            *SETTINGS, "-q", "--cluster", address,
+        ],
+    )  # fmt: skip
+    assert result.exit_code == 1
+    assert f"{len(expected)} image(s) failed: " + ", ".join(sorted(expected)) in result.output
+    for name, message in expected.items():
+        assert f"{root / name}: " in result.output and message in result.output
+    assert list_h5_names(out) == [f"{i:02d}.png" for i in range(8)]
+
+
+def test_an_image_that_fails_its_task_every_time_is_reported_alone(
+    collection, reference, random_weights_dir, tmp_path, monkeypatch
+):
+    import giftcli.extraction
+
+    describe = giftcli.extraction.describe_image
+
+    def poisoned(image, *args):
+        if image.shape[:2] == (320, 240):  # rot90/2.png: an uncaught failure in a library
+            raise RuntimeError("poisoned")
+        return describe(image, *args)
+
+    monkeypatch.setattr(giftcli.extraction, "describe_image", poisoned)
+    with distributed.LocalCluster(  # workers in this process see the patch
+        n_workers=2,
+        processes=False,
+        protocol="tcp",
+        dashboard_address=None,
+        worker_dashboard_address=None,
+    ) as local:
+        spec = ClusterSpec(address=local.scheduler_address)
+        report = extract_api(collection, tmp_path / "features.h5", random_weights_dir, spec, 4)
+    assert list(report.failed) == ["rot90/2.png"]
+    assert "failed on every try (RuntimeError: poisoned)" in report.failed["rot90/2.png"]
+    names = [n for n in list_h5_names(reference) if n != "rot90/2.png"]
+    assert list_h5_names(tmp_path / "features.h5") == names
+    for name in names:
+        np.testing.assert_array_equal(
+            read_features(tmp_path / "features.h5", name).keypoints,
+            read_features(reference, name).keypoints,
+        )
+
+
+# --- weights, plan, options -------------------------------------------------------------
+
+
+def test_workers_check_the_weights_they_are_sent(random_weights_dir):
+    descriptor = make_descriptor("gift", "cpu", random_weights_dir, "fp32")
+    plugin = DescriptorPlugin.of(descriptor, "cpu", random_weights_dir)
+    assert plugin.weights == (random_weights_dir / "gift.pt").read_bytes()
+    assert plugin.descriptor().sha256 == descriptor.sha256
+    entry = read_manifest(random_weights_dir)["gift"]
+    corrupt = bytearray(plugin.weights)
+    corrupt[-1] ^= 1
+    bad = DescriptorPlugin("gift", "cpu", "fp32", descriptor.sha256, entry, bytes(corrupt))
+    with pytest.raises(WeightsError, match="does not match the manifest"):
+        bad.descriptor()
+    other = DescriptorPlugin("gift", "cpu", "fp32", "0" * 64, entry, plugin.weights)
+    with pytest.raises(WeightsError, match="not the driver's"):
+        other.descriptor()
+
+
+def test_shards_keep_their_names_when_some_items_are_done():
+    names = [f"{i}.png" for i in range(7)]
+    shards = make_shards(names, 3)
+    assert [len(s.items) for s in shards] == [3, 3, 1]
+    assert [n for s in shards for n in s.items] == names
+    resumed = make_shards(names, 3, done={"0.png", "1.png", "2.png", "4.png"})
+    assert [s.items for s in resumed] == [("3.png", "5.png"), ("6.png",)]
+    assert [s.id for s in resumed] == [s.id for s in shards[1:]]
+    assert [s.id for s in shards[0].split()] == [Shard.of([n]).id for n in names[:3]]
+
+
+@pytest.mark.parametrize(
+    "value", ["local:0", "local", "tcp://host", "http://host:8786", "host:8786"]
+)
+def test_a_cluster_that_is_not_local_n_or_an_address_is_a_usage_error(value, tmp_path):
+    result = CliRunner().invoke(cli, ["extract", str(tmp_path), "-o", "f.h5", "--cluster", value])
+    assert result.exit_code == 2
+    assert "expected local:N" in result.output
+    assert ClusterSpec.parse("local:3") == ClusterSpec(workers=3)
+    assert str(ClusterSpec.parse("tcp://10.0.0.1:8786")) == "tcp://10.0.0.1:8786"
+
+
+def test_cluster_errors_are_one_line(monkeypatch, scene_matches, tmp_path):
+    result = CliRunner().invoke(cli, ["match", "--colmap-db", "x.db", "--cluster", "local:2"])
+    assert result.exit_code == 2 and "give FEATURES" in result.output
+    monkeypatch.setitem(sys.modules, "distributed", None)  # not installed
+    with (
+        pytest.raises(ClusterError, match=r"pip install 'gift\[cluster\]'"),
+        connect(ClusterSpec(workers=2)),
+    ):
+        pass
+    features, _ = scene_matches
+    result = CliRunner().invoke(
+        cli, ["match", str(features), "-o", str(tmp_path / "m.h5"), "--cluster", "local:2"]
+    )
+    assert result.exit_code == 1
+    assert "Error: --cluster local:2: needs Dask" in result.output
