@@ -11,8 +11,8 @@ install: $(STAMP)
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --upgrade pip
-	$(BIN)/pip install torch==2.13.0
-	$(BIN)/pip install -e '.[dev]'
+	$(BIN)/pip install torch==2.13.0 'dask[distributed]==2026.8.0'
+	$(BIN)/pip install -e '.[dev,cluster]'
 	touch $(STAMP)
 
 # Debian's COLMAP (3.8 on Debian 12) for the checks that run the real `colmap` on gift's
@@ -48,6 +48,7 @@ bench: install data
 	$(BIN)/python benchmarks/quality.py
 	$(BIN)/python benchmarks/scale_identity.py
 	$(BIN)/python benchmarks/dog_geometry.py
+	$(BIN)/python benchmarks/cluster.py
 
 clean:
 	rm -rf $(VENV) results build dist
