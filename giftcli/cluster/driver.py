@@ -14,7 +14,7 @@ import torch
 
 from ..descriptors import LearnedDescriptor, SIFTDescriptor
 from ..detectors import DoGDetector, GridDetector
-from ..extraction import ExtractReport, FeatureSink, provenance
+from ..extraction import ExtractReport, FeatureSink, _describe_device, provenance
 from ..images import ImageError, list_images
 from ..match_features import H5FeatureSource, MatchReport, MatchSink, match_provenance
 from ..matching import MatchConfig
@@ -29,12 +29,6 @@ EXTRACT_SHARD_SIZE = 16
 """Images per extraction task (about 10 s of work on one CPU core)."""
 MATCH_SHARD_SIZE = 500
 """Pairs per matching task."""
-
-
-def _descriptor_device(descriptor: LearnedDescriptor | SIFTDescriptor) -> str:
-    if isinstance(descriptor, LearnedDescriptor):
-        return next(descriptor.model.parameters()).device.type
-    return "cpu"
 
 
 def extract_on_cluster(
@@ -93,7 +87,7 @@ def extract_on_cluster(
                 report.empty.append(name)
                 logger.warning("%s: no keypoints found; stored empty arrays", image_dir / name)
 
-        plugin = DescriptorPlugin.of(descriptor, _descriptor_device(descriptor), weights)
+        plugin = DescriptorPlugin.of(descriptor, _describe_device(descriptor).type, weights)
         shards = make_shards(names, shard_size or EXTRACT_SHARD_SIZE, done)
         failed = run_shards(
             spec,
