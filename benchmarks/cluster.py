@@ -2,11 +2,12 @@
 the driver's merge cost.
 
 Run by ``make bench`` (``python benchmarks/cluster.py``). Throughput: whole ``gift
-extract`` processes (start-up included; the cluster's start-up too) over ``--images``
-480x360 photos: the wallpapers of ``make data`` where they are there, else crops of the
-demo scene's views; gift with the shipped weights (``--precision auto``), 1024 DoG
-keypoints. One process computes with torch's threads (one per core); the cluster runs
-``--workers`` worker processes of one thread each. The two outputs are compared.
+extract`` processes over ``--images`` 480x360 photos, with their start-up (the cluster's
+too) and without it (the time of a run on the first image alone taken off). The photos
+are the wallpapers of ``make data`` where they are there, else crops of the demo scene's
+views; gift with the shipped weights (``--precision auto``), 1024 DoG keypoints. One
+process computes with torch's threads (one per core); the cluster runs ``--workers``
+worker processes of one thread each. The two outputs are compared.
 
 Merge cost: the driver's merge of a finished shard of 1000 images (their features
 repeated) into a new features file and into a new COLMAP database, and of 1000 pairs'
@@ -66,13 +67,24 @@ def write_photos(folder: Path, count: int) -> str:
     return source
 
 
-def extract_rate(folder: Path, out: Path, options: list[str]) -> float:
-    """Images/s of one whole ``gift extract`` process."""
-    count = len(list(folder.iterdir()))
+def extract_seconds(folder: Path, out: Path, options: list[str]) -> float:
+    """Wall time of one whole ``gift extract`` process."""
     command = [sys.executable, "-m", "giftcli", "extract", str(folder), "-o", str(out)]
     start = time.perf_counter()
     subprocess.run([*command, "--max-keypoints", "1024", "-q", *options], check=True)
-    return count / (time.perf_counter() - start)
+    return time.perf_counter() - start
+
+
+def rates(tmp: Path, label: str, options: list[str]) -> tuple[float, float, float]:
+    """(images/s of the whole process, start-up seconds, images/s after start-up): the
+    start-up is the time of a run on the first image alone."""
+    folder = tmp / "images"
+    count = len(list(folder.iterdir()))
+    (tmp / "first.txt").write_text(sorted(p.name for p in folder.iterdir())[0] + "\n")
+    first = ["--image-list", str(tmp / "first.txt")]
+    startup = extract_seconds(folder, tmp / f"{label}-first.h5", [*first, *options])
+    total = extract_seconds(folder, tmp / f"{label}.h5", options)
+    return count / total, startup, (count - 1) / (total - startup)
 
 
 def compare(path: Path, reference: Path) -> str:
@@ -151,9 +163,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         source = write_photos(tmp / "images", args.images)
-        one = extract_rate(tmp / "images", tmp / "one.h5", [])
         spec = f"local:{args.workers}"
-        many = extract_rate(tmp / "images", tmp / "cluster.h5", ["--cluster", spec])
+        one = rates(tmp, "one", [])
+        many = rates(tmp, "cluster", ["--cluster", spec])
         agreement = compare(tmp / "cluster.h5", tmp / "one.h5")
         precision = read_attrs(tmp / "one.h5")["precision"]
         costs = merge_costs(tmp / "one.h5", tmp)
@@ -163,8 +175,13 @@ def main() -> None:
     )
     print(f"  CPU: {cpu_description()}, {os.cpu_count()} cores")
     print(f"  load average {load_before:.1f} -> {os.getloadavg()[0]:.1f}")
-    print(f"  1 process:                     {one:6.2f} images/s")
-    print(f"  --cluster {spec} ({args.workers} workers): {many:6.2f} images/s = {many / one:.2f}x")
+    print("  images/s of the whole process; start-up (a run on 1 image); images/s after it")
+    for label, (rate, startup, net) in (("1 process", one), (f"--cluster {spec}", many)):
+        print(f"  {label:<18} {rate:5.2f} images/s  {startup:5.1f} s  {net:5.2f} images/s")
+    print(
+        f"  cluster / 1 process: {many[0] / one[0]:.2f}x whole, "
+        f"{many[2] / one[2]:.2f}x after start-up"
+    )
     print(f"  cluster vs 1 process: {agreement}")
     for output, seconds in costs.items():
         print(f"  merge of {MERGED} images into a {output}: {seconds:.2f} s")

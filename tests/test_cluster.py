@@ -57,6 +57,7 @@ def cluster():
             threads_per_worker=1,
             host="127.0.0.1",
             dashboard_address=None,
+            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
             silence_logs=logging.ERROR,
         ) as local,
         distributed.Client(local) as client,
@@ -243,7 +244,7 @@ def test_an_image_that_fails_its_task_every_time_is_reported_alone(
         processes=False,
         protocol="tcp",
         dashboard_address=None,
-        worker_dashboard_address=None,
+        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
     ) as local:
         spec = ClusterSpec(address=local.scheduler_address)
         report = extract_api(collection, tmp_path / "features.h5", random_weights_dir, spec, 4)

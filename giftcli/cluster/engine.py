@@ -90,6 +90,7 @@ def connect(spec: ClusterSpec) -> Iterator:
                 processes=True,
                 host="127.0.0.1",
                 dashboard_address=None,
+                scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},  # not Dask's fixed port
                 silence_logs=logging.ERROR,
             ) as cluster,
             distributed.Client(cluster) as client,

@@ -10,6 +10,7 @@ manifest entry there, and the plugin checks that it is the sha256 the driver loa
 from __future__ import annotations
 
 import json
+import logging
 import tempfile
 from pathlib import Path
 
@@ -67,6 +68,8 @@ class DescriptorPlugin(WorkerPlugin):
         )
 
     def setup(self, worker=None) -> None:
+        # What the tasks log, the driver reports from the shard records: not twice.
+        logging.getLogger("giftcli").addHandler(logging.NullHandler())
         self.descriptor()
 
     def descriptor(self) -> LearnedDescriptor | SIFTDescriptor:
