@@ -5,12 +5,19 @@ workers need not see the driver's weights folder). Dask hands it to every worker
 joins the cluster, restarted ones included; each loads the model through
 :func:`giftcli.descriptors.make_descriptor`, which checks the file's sha256 against the
 manifest entry there, and the plugin checks that it is the sha256 the driver loaded.
+
+It also gives the worker process back glibc's adaptive ``malloc``: Dask's nanny starts
+workers with ``MALLOC_TRIM_THRESHOLD_=65536``, which turns off glibc's adaptive mmap
+threshold, so that every large tensor is mapped and page-faulted anew (gift extracted
+1.4x slower in such a worker, docs/performance.md).
 """
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
+import os
 import tempfile
 from pathlib import Path
 
@@ -20,6 +27,24 @@ from .. import __version__
 from ..descriptors import LearnedDescriptor, SIFTDescriptor, make_descriptor
 from ..weights import WeightsError, read_manifest, sha256_file, weights_dir
 from .engine import ClusterError
+
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+"""glibc's ``mallopt`` parameters."""
+MMAP_THRESHOLD = 32 << 20
+"""The largest mmap threshold glibc's adaptive ``malloc`` reaches on 64-bit Linux (its
+trim threshold is twice that)."""
+
+
+def adaptive_malloc() -> None:
+    """Undo a ``MALLOC_TRIM_THRESHOLD_`` in this process's environment (see module doc)."""
+    if "MALLOC_TRIM_THRESHOLD_" not in os.environ:
+        return
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc: the variable means nothing here
+        return
+    libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)
+    libc.mallopt(M_TRIM_THRESHOLD, 2 * MMAP_THRESHOLD)
 
 
 class DescriptorPlugin(WorkerPlugin):
@@ -70,6 +95,7 @@ class DescriptorPlugin(WorkerPlugin):
     def setup(self, worker=None) -> None:
         # What the tasks log, the driver reports from the shard records: not twice.
         logging.getLogger("giftcli").addHandler(logging.NullHandler())
+        adaptive_malloc()
         self.descriptor()
 
     def descriptor(self) -> LearnedDescriptor | SIFTDescriptor:
