@@ -9,7 +9,7 @@ manifest entry there, and the plugin checks that it is the sha256 the driver loa
 It also gives the worker process back glibc's adaptive ``malloc``: Dask's nanny starts
 workers with ``MALLOC_TRIM_THRESHOLD_=65536``, which turns off glibc's adaptive mmap
 threshold, so that every large tensor is mapped and page-faulted anew (gift extracted
-1.4x slower in such a worker, docs/performance.md).
+about 1.25x slower with it: docs/performance.md).
 """
 
 from __future__ import annotations
