@@ -38,6 +38,16 @@ SETTINGS = ["--max-keypoints", "60", "--resize-max", "240", "--precision", "fp32
 GIFT = [sys.executable, "-m", "giftcli"]
 
 
+@pytest.fixture(scope="module", autouse=True)
+def environment_kept():
+    """Dask's nanny sets its workers' environment (``MALLOC_TRIM_THRESHOLD_``, ...) in the
+    process that starts them, here pytest's: the tests after these get theirs back."""
+    saved = dict(os.environ)
+    yield
+    os.environ.clear()
+    os.environ.update(saved)
+
+
 @pytest.fixture(scope="module")
 def collection(tmp_path_factory) -> Path:
     """The test images (tests/data) and 8 small textures."""

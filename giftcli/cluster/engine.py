@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -83,6 +84,7 @@ def connect(spec: ClusterSpec) -> Iterator:
     """
     distributed = require_dask(spec)
     if spec.workers is not None:
+        saved = dict(os.environ)  # Dask's nanny sets its workers' environment in this one
         with (
             distributed.LocalCluster(
                 n_workers=spec.workers,
@@ -95,7 +97,11 @@ def connect(spec: ClusterSpec) -> Iterator:
             ) as cluster,
             distributed.Client(cluster) as client,
         ):
-            yield client
+            try:
+                yield client
+            finally:
+                os.environ.clear()
+                os.environ.update(saved)
         return
     try:
         client = distributed.Client(spec.address, timeout="20s")
