@@ -17,7 +17,7 @@ docs/performance.md records a run.
 
 from __future__ import annotations
 
-from giftcli.cpu_runtime import apply_cpu_runtime_defaults
+from giftcli.runtime.cpu_defaults import apply_cpu_runtime_defaults
 
 apply_cpu_runtime_defaults()  # before torch loads, as the `gift` command does
 
@@ -35,13 +35,19 @@ import numpy as np
 from speed import cpu_description
 
 from giftcli.cluster.merge import merge_features, merge_matches
-from giftcli.colmap_db import ColmapFeatureSink
-from giftcli.colmap_schema import schema_kept
-from giftcli.extraction import H5FeatureSink
-from giftcli.h5io import features_datasets, list_h5_names, names_to_pair, read_attrs, read_features
-from giftcli.images import read_image
-from giftcli.match_features import H5MatchSink, match_provenance
-from giftcli.matching import MatchConfig, mutual_nn_match
+from giftcli.io.colmap.schema import schema_kept
+from giftcli.io.colmap.sinks import ColmapFeatureSink
+from giftcli.io.hdf5 import (
+    H5FeatureSink,
+    H5MatchSink,
+    features_datasets,
+    names_to_pair,
+    read_features,
+)
+from giftcli.io.images import read_image
+from giftcli.io.staged_h5 import list_h5_names, read_attrs
+from giftcli.matching.match_pairs import match_provenance
+from giftcli.matching.mutual_nn import MatchConfig, mutual_nn_match
 
 ROOT = Path(__file__).resolve().parents[1]
 WALLPAPERS = ROOT / "data" / "train_images.txt"
@@ -109,11 +115,8 @@ def repeated_shard(features: Path, shard: Path) -> list[str]:
     merged = [f"{i:04d}.jpg" for i in range(MERGED)]
     with h5py.File(shard, "w") as f:
         for i, name in enumerate(merged):
-            feats = read_features(features, names[i % len(names)])
             group = f.create_group(name)
-            datasets = features_datasets(
-                feats.keypoints, feats.descriptors, feats.scores, feats.image_size
-            )
+            datasets = features_datasets(read_features(features, names[i % len(names)]))
             for key, value in datasets.items():
                 group.create_dataset(key, data=value)
     return merged

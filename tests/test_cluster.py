@@ -27,11 +27,12 @@ from giftcli.cluster.driver import extract_on_cluster
 from giftcli.cluster.engine import ClusterError, ClusterSpec, connect
 from giftcli.cluster.shards import Shard, make_shards
 from giftcli.cluster.workers import DescriptorPlugin
-from giftcli.descriptors import make_descriptor
-from giftcli.detectors import make_detector
-from giftcli.extraction import H5FeatureSink, provenance
-from giftcli.h5io import list_h5_names, read_attrs, read_features, read_matches
-from giftcli.weights import WeightsError, read_manifest
+from giftcli.features.descriptors import load_descriptor
+from giftcli.features.detectors import make_detector
+from giftcli.features.extraction import provenance
+from giftcli.io.hdf5 import H5FeatureSink, read_features, read_matches
+from giftcli.io.staged_h5 import list_h5_names, read_attrs
+from giftcli.model.weights import WeightsError, read_manifest
 
 DATA = Path(__file__).parent / "data"
 SETTINGS = ["--max-keypoints", "60", "--resize-max", "240", "--precision", "fp32"]
@@ -106,8 +107,8 @@ def reference(collection, random_weights_dir, tmp_path_factory) -> Path:
 
 
 def extract_api(collection, out, weights_dir, spec, shard_size=2) -> object:
-    detector = make_detector("dog", max_keypoints=60)
-    descriptor = make_descriptor("gift", "cpu", weights_dir, "fp32")
+    descriptor = load_descriptor("gift", "cpu", weights_dir, "fp32")
+    detector = make_detector("dog", max_keypoints=60, one_per_location=True)  # as extract's
     sink = H5FeatureSink(out, provenance(detector, descriptor, 240))
     return extract_on_cluster(
         spec, out, collection, sink, detector, descriptor, 240,
@@ -239,16 +240,16 @@ def test_bad_images_are_reported_by_name_and_the_rest_is_done(
 def test_an_image_that_fails_its_task_every_time_is_reported_alone(
     collection, reference, random_weights_dir, tmp_path, monkeypatch
 ):
-    import giftcli.extraction
+    import giftcli.features.extraction as extraction
 
-    describe = giftcli.extraction.describe_image
+    describe = extraction.describe_image
 
     def poisoned(image, *args):
         if image.shape[:2] == (320, 240):  # rot90/2.png: an uncaught failure in a library
             raise RuntimeError("poisoned")
         return describe(image, *args)
 
-    monkeypatch.setattr(giftcli.extraction, "describe_image", poisoned)
+    monkeypatch.setattr(extraction, "describe_image", poisoned)
     with distributed.LocalCluster(  # workers in this process see the patch
         n_workers=2,
         processes=False,
@@ -273,7 +274,7 @@ def test_an_image_that_fails_its_task_every_time_is_reported_alone(
 
 
 def test_workers_check_the_weights_they_are_sent(random_weights_dir):
-    descriptor = make_descriptor("gift", "cpu", random_weights_dir, "fp32")
+    descriptor = load_descriptor("gift", "cpu", random_weights_dir, "fp32")
     plugin = DescriptorPlugin.of(descriptor, "cpu", random_weights_dir)
     assert plugin.weights == (random_weights_dir / "gift.pt").read_bytes()
     assert plugin.descriptor().sha256 == descriptor.sha256

@@ -11,23 +11,20 @@ import pycolmap
 import pytest
 from conftest import database_tables, has_only_colmap3_tables
 
-from giftcli.colmap_db import (
-    ColmapError,
-    ColmapFeatureSink,
-    ColmapFeatureSource,
-    ColmapMatchSink,
-    import_colmap,
-    read_intrinsics,
-)
-from giftcli.colmap_schema import read_schema, schema_kept
-from giftcli.descriptors import make_descriptor
-from giftcli.detectors import make_detector
-from giftcli.extraction import extract_features, provenance
-from giftcli.h5io import OutputMismatchError, read_features, read_matches
-from giftcli.images import read_image
-from giftcli.match_features import MatchInputError, match_pairs
-from giftcli.pairs import pairs_exhaustive
-from giftcli.pose_gt import read_colmap_model
+from giftcli.evaluation.ground_truth import read_colmap_model
+from giftcli.features.descriptors import load_descriptor
+from giftcli.features.detectors import make_detector
+from giftcli.features.extraction import extract_features, provenance
+from giftcli.io.colmap.cameras import read_intrinsics
+from giftcli.io.colmap.importer import import_colmap
+from giftcli.io.colmap.schema import ColmapError, read_schema, schema_kept
+from giftcli.io.colmap.sinks import ColmapFeatureSink, ColmapMatchSink
+from giftcli.io.colmap.source import ColmapFeatureSource
+from giftcli.io.hdf5 import MatchInputError, read_features, read_matches
+from giftcli.io.images import read_image
+from giftcli.io.staged_h5 import OutputMismatchError
+from giftcli.matching.match_pairs import match_pairs
+from giftcli.matching.pairs import pairs_exhaustive
 
 CALIBRATED = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
 UNDEFINED = pycolmap.TwoViewGeometryConfiguration.UNDEFINED
@@ -169,7 +166,7 @@ def test_extract_into_a_database_stores_readable_descriptors(
 ):
     images = posed_scene / "images"
     detector = make_detector("dog", max_keypoints=300)
-    sift = make_descriptor("sift")
+    sift = load_descriptor("sift")
     database = tmp_path / "sift.db"
     extract_in_schema(database, images, sift, schema)
     assert read_schema(database).schema == schema
@@ -192,7 +189,7 @@ def test_extract_into_a_database_stores_readable_descriptors(
 
     source.close()
 
-    gift = make_descriptor("gift", "cpu", random_weights_dir)
+    gift = load_descriptor("gift", "cpu", random_weights_dir)
     database = tmp_path / "gift.db"
     report = extract_in_schema(database, images, gift, schema)
     assert len(report.done) == 5
@@ -216,7 +213,7 @@ def test_extract_into_a_database_stores_readable_descriptors(
 
 def test_match_a_database_in_place(posed_scene, tmp_path):
     images = posed_scene / "images"
-    detector, sift = make_detector("dog", max_keypoints=300), make_descriptor("sift")
+    detector, sift = make_detector("dog", max_keypoints=300), load_descriptor("sift")
     database = tmp_path / "db.db"
     extract_into(
         ColmapFeatureSink(database, images, provenance(detector, sift, None)), images, sift
@@ -241,7 +238,7 @@ def test_match_a_database_in_place(posed_scene, tmp_path):
 
 def test_overwrite_replaces_the_database_only_when_done(posed_scene, tmp_path):
     images = posed_scene / "images"
-    detector, sift = make_detector("dog", max_keypoints=100), make_descriptor("sift")
+    detector, sift = make_detector("dog", max_keypoints=100), load_descriptor("sift")
     database = tmp_path / "db.db"
     extract_into(
         ColmapFeatureSink(database, images, provenance(detector, sift, None)), images, sift
@@ -264,3 +261,38 @@ def test_overwrite_replaces_the_database_only_when_done(posed_scene, tmp_path):
         db.write_keypoints(image_id, np.zeros((3, 2), np.float32))
     with pytest.raises(OutputMismatchError, match="keypoints that gift did not write"):
         ColmapFeatureSink(foreign, images, provenance(detector, sift, None))
+
+
+def test_intrinsics_file_comments_and_bad_text(tmp_path):
+    good = tmp_path / "intrinsics.txt"
+    good.write_text("# name model w h params\n\n  view00.png PINHOLE 64 48 50 50 32 24\n")
+    cameras = read_intrinsics(good)
+    assert list(cameras) == ["view00.png"] and list(cameras["view00.png"].params) == [
+        50,
+        50,
+        32,
+        24,
+    ]
+    bad = tmp_path / "binary.txt"
+    bad.write_bytes(b"\xff\xfe view00.png")
+    with pytest.raises(ColmapError, match="binary.txt: not a text intrinsics file"):
+        read_intrinsics(bad)
+
+
+def test_a_second_output_gets_only_what_it_lacks(posed_scene, tmp_path):
+    """``extract -o f.h5 --colmap-db d.db`` after ``-o f.h5``: the images go into the new
+    database and the features file, which has them all, is left as it was."""
+    from giftcli import ExtractSettings, extract
+
+    images, out, database = posed_scene / "images", tmp_path / "f.h5", tmp_path / "d.db"
+    settings = ExtractSettings("sift", max_keypoints=100)
+    assert len(extract(images, out, settings).done) == 5
+    before = out.read_bytes()
+    both = extract(images, out, settings, colmap_db=database)
+    assert (len(both.done), len(both.skipped)) == (5, 0)  # described again, for the database
+    assert out.read_bytes() == before
+    source = ColmapFeatureSource(database)
+    assert source.names() == sorted(p.name for p in images.iterdir())
+    source.close()
+    again = extract(images, out, settings, colmap_db=database)
+    assert (len(again.done), len(again.skipped)) == (0, 5)

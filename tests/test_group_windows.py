@@ -1,4 +1,4 @@
-"""Group windows placed at the detected scale and orientation (giftcli/group_windows.py)."""
+"""Group windows placed at the detected scale and orientation (giftcli/model/group_windows.py)."""
 
 from __future__ import annotations
 
@@ -8,10 +8,11 @@ import torch
 from conftest import make_texture
 from test_invariance import rotate_clockwise
 
-from giftcli.descriptors import make_descriptor
-from giftcli.detectors import DoGDetector, Keypoints
-from giftcli.group_sampling import GIFT_GRID, GIFT_R_GRID
-from giftcli.group_windows import GroupWindow, select_windows, usable_depth, window_starts
+from giftcli.features.descriptors import load_descriptor
+from giftcli.features.detectors import DoGDetector
+from giftcli.model.group_sampling import GIFT_GRID, GIFT_R_GRID
+from giftcli.model.group_windows import GroupWindow, select_windows, usable_depth, window_starts
+from giftcli.types import Keypoints
 
 DETECTOR = GroupWindow("detector", depth=8, reference_size=3.0)
 
@@ -97,7 +98,7 @@ def test_detector_windows_follow_a_half_turn(random_weights_dir, rotated_pair):
     kp1 = detector.detect(rotated)
     scores = {}
     for name in ("gift", "gift-dw"):
-        desc = make_descriptor(name, "cpu", random_weights_dir, precision="fp32")
+        desc = load_descriptor(name, "cpu", random_weights_dir, precision="fp32")
         d0, d1 = desc.describe(image, kp0), desc.describe(rotated, kp1)
         scores[name] = _matched(d0, d1, kp0, kp1, image, 2)
     # measured: gift-dw 0.935, gift 0.02 (seeded random weights, 400 DoG keypoints)
@@ -122,3 +123,20 @@ def test_interpolated_windows_blend_the_neighbouring_steps():
     hi_r = select_windows(feats, whole[0], (r0 + 1) % 8, GIFT_GRID)
     torch.testing.assert_close(out[0], 0.75 * lo[0] + 0.25 * hi_s[0])  # a quarter step up
     torch.testing.assert_close(out[1], 0.5 * lo[1] + 0.5 * hi_r[1])  # half a step round
+
+
+def test_half_octave_levels_sit_between_the_octaves():
+    window = GroupWindow("detector", depth=8, scale_substeps=2)
+    grid = window.sample_grid(GIFT_GRID)
+    assert grid.num_scales == 15 and window.span(GIFT_GRID) == 9
+    np.testing.assert_allclose(grid.scales[::2], GIFT_GRID.scales + (0.5**5, 0.5**6, 0.5**7))
+    np.testing.assert_allclose(grid.scales[1], 2**-0.5)
+    # starts count half-octaves: a 3 * 2^1.5 px keypoint starts 3 levels deep, clipped to 15 - 9
+    sizes = np.array([3.0, 3.0 * 2**1.5, 3.0 * 2**5])
+    assert window_starts(window, GIFT_GRID, 15, sizes, None, 3)[0].tolist() == [0, 3, 6]
+    # the window reads every second level: octaves apart, like the embedder's grid
+    feats = torch.arange(15 * 8, dtype=torch.float32).reshape(1, 1, 15, 8)
+    out = select_windows(feats, torch.tensor([3]), torch.tensor([0]), GIFT_GRID, 2)
+    torch.testing.assert_close(out[0, 0, :, 0], feats[0, 0, [3, 5, 7, 9, 11], 0])
+    assert GroupWindow.from_dict(window.to_dict()) == window
+    assert "scale_substeps" not in GroupWindow("detector").to_dict()

@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 from conftest import make_texture, write_image
 
-from giftcli.images import ImageError
-from giftcli.wallpapers import (
+from giftcli.data.wallpapers import (
     NEAR_DUPLICATE_CORRELATION,
     image_fingerprint,
     name_key,
     scan_wallpapers,
     split_wallpapers,
 )
+from giftcli.io.images import ImageError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -47,6 +47,8 @@ def tree(tmp_path: Path) -> Path:
     write_image(root / f"{mate}/Aurora-Warm-no-logo.png", warm)
     write_image(root / f"{mate}/tiny.png", make_texture(200, 300, seed=8))
     write_image(root / "usr/share/backgrounds/omega.jpg", make_texture(480, 640, seed=9))
+    fixture = "usr/lib/python3/dist-packages/skimage/registration/tests/data/moved.png"
+    write_image(root / fixture, make_texture(480, 640, seed=10))
     return root
 
 
@@ -83,7 +85,10 @@ def test_scan_groups_twins_and_skips_the_rest(tree: Path) -> None:
         "omega": ["omega.jpg"],
     }
     names = {wp.name for wp in wallpapers}
-    assert not any(n.endswith(("640x480.jpg", "screenshot.png", "tiny.png", ".svg")) for n in names)
+    assert not any(
+        n.endswith(("640x480.jpg", "screenshot.png", "tiny.png", ".svg", "moved.png"))
+        for n in names
+    )
 
 
 def test_split_holds_out_whole_groups(tree: Path, tmp_path: Path) -> None:
@@ -129,7 +134,7 @@ def test_committed_validation_list_has_no_twin_in_training() -> None:
     root = REPO / "data" / "wallpapers"
     split = split_wallpapers(root, REPO / "benchmarks" / "validation_images.txt")
     assert 12 <= len(split.validation) <= 16
-    from giftcli.images import read_image
+    from giftcli.io.images import read_image
 
     held = {p.resolve() for p in split.validation}
     val_keys = {name_key(p.relative_to(root).as_posix()) for p in split.validation}

@@ -7,7 +7,7 @@ into the outputs the user asked for (:mod:`.merge`), through the same sinks a
 single-machine run writes with. :mod:`.engine` connects to the cluster and schedules
 the shards; :mod:`.driver` puts it together for ``gift extract`` and ``gift match``.
 
-Each task writes its shard with :class:`giftcli.h5io.StagedH5Writer` (crash-safe, and
+Each task writes its shard with :class:`giftcli.io.staged_h5.StagedH5Writer` (crash-safe, and
 resumable inside the shard) into ``<output>.shards/``, which the driver and every worker
 must see at the same path (a shared filesystem on a real cluster). Dask is an optional
 dependency (``pip install 'gift[cluster]'``); nothing here imports it before

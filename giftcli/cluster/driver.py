@@ -12,13 +12,13 @@ from pathlib import Path
 
 import torch
 
-from ..descriptors import LearnedDescriptor, SIFTDescriptor
-from ..detectors import DoGDetector, GridDetector
-from ..extraction import ExtractReport, FeatureSink, _describe_device, provenance
-from ..images import ImageError, list_images
-from ..match_features import H5FeatureSource, MatchReport, MatchSink, match_provenance
-from ..matching import MatchConfig
-from ..pairs import Pair, dedup_pairs
+from ..features.extraction import ExtractReport, provenance
+from ..io.hdf5 import H5FeatureSource
+from ..io.images import ImageError, list_images
+from ..matching.match_pairs import MatchReport, match_provenance
+from ..matching.mutual_nn import MatchConfig
+from ..matching.pairs import dedup_pairs
+from ..types import Descriptor, Detector, FeatureSink, MatchSink, Pair
 from .engine import ClusterError, ClusterSpec, require_dask, run_shards
 from .merge import merge_features, merge_matches
 from .shards import Shard, make_shards
@@ -32,12 +32,12 @@ MATCH_SHARD_SIZE = 500
 
 
 def extract_on_cluster(
-    spec: ClusterSpec,
+    spec: ClusterSpec | str,
     work: Path,
     image_dir: Path,
     sink: FeatureSink,
-    detector: DoGDetector | GridDetector,
-    descriptor: LearnedDescriptor | SIFTDescriptor,
+    detector: Detector,
+    descriptor: Descriptor,
     max_side: int | None = None,
     image_list: Path | None = None,
     progress: bool = False,
@@ -47,7 +47,7 @@ def extract_on_cluster(
     overwrite: bool = False,
     shard_size: int | None = None,
 ) -> ExtractReport:
-    """:func:`giftcli.extraction.extract_features` on the cluster ``spec``; closes the
+    """:func:`giftcli.features.extraction.extract_features` on the cluster ``spec``; closes the
     sink (aborts it after an error or an interrupt).
 
     ``work`` is the output whose ``.shards`` folder holds the shards; ``weights`` the
@@ -59,6 +59,7 @@ def extract_on_cluster(
         ImageError: ``image_dir`` holds no images (or the list names missing ones).
         ClusterError: see :func:`.engine.connect` and :class:`.engine.ShardRunner`.
     """
+    spec = ClusterSpec.parse(spec) if isinstance(spec, str) else spec
     require_dask(spec)
     from .tasks import ExtractJob, extract_shard
     from .workers import DescriptorPlugin
@@ -87,7 +88,7 @@ def extract_on_cluster(
                 report.empty.append(name)
                 logger.warning("%s: no keypoints found; stored empty arrays", image_dir / name)
 
-        plugin = DescriptorPlugin.of(descriptor, _describe_device(descriptor).type, weights)
+        plugin = DescriptorPlugin.of(descriptor, descriptor.device.type, weights)
         shards = make_shards(names, shard_size or EXTRACT_SHARD_SIZE, done)
         failed = run_shards(
             spec,
@@ -113,7 +114,7 @@ def extract_on_cluster(
 
 
 def match_on_cluster(
-    spec: ClusterSpec,
+    spec: ClusterSpec | str,
     work: Path,
     source: H5FeatureSource,
     pairs: list[Pair],
@@ -125,7 +126,7 @@ def match_on_cluster(
     overwrite: bool = False,
     shard_size: int | None = None,
 ) -> MatchReport:
-    """:func:`giftcli.match_features.match_pairs` on the cluster ``spec``: closes the
+    """:func:`giftcli.matching.match_pairs.match_pairs` on the cluster ``spec``: closes the
     sinks after a complete run (which verifies a database's pairs), aborts them after an
     error or an interrupt. ``work`` is the output whose ``.shards`` folder holds the
     shards; workers match on ``device`` too.
@@ -134,6 +135,7 @@ def match_on_cluster(
         ClusterError: pairs that failed on every try (after the sinks are closed: the
             rest is saved), and see :func:`.engine.connect`.
     """
+    spec = ClusterSpec.parse(spec) if isinstance(spec, str) else spec
     require_dask(spec)
     from .tasks import MatchJob, match_shard
 

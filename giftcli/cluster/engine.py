@@ -16,8 +16,8 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..errors import GiftError
-from ..progress import progress_bar
+from ..runtime.errors import GiftError
+from ..runtime.progress import progress_bar
 from .shards import Shard, ShardFolder
 
 logger = logging.getLogger("giftcli")

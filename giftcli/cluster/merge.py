@@ -3,20 +3,16 @@
 Items go in the order given (the plan's), so the outputs get what a single-machine run
 writes, in its order (which fixes a COLMAP database's image ids). Each item is read
 once and put once: the merge costs time linear in the output's size (the sinks' own
-commits are linear too: see :mod:`giftcli.h5io`).
+commits are linear too: see :mod:`giftcli.io.staged_h5`).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
-from ..detectors import Keypoints
-from ..extraction import FeatureSink, ImageFeatures
-from ..h5io import names_to_pair, open_h5, read_features
-from ..match_features import MatchSink
-from ..pairs import Pair
+from ..io.hdf5 import names_to_pair, read_features
+from ..io.staged_h5 import open_h5
+from ..types import FeatureSink, MatchSink, Pair
 
 
 def merge_features(shard_file: Path, names: list[str], sink: FeatureSink) -> list[str]:
@@ -24,19 +20,10 @@ def merge_features(shard_file: Path, names: list[str], sink: FeatureSink) -> lis
     the names without keypoints."""
     empty = []
     for name in names:
-        stored = read_features(shard_file, name)
-        count = len(stored.keypoints)
-        if count == 0:
+        features = read_features(shard_file, name)
+        if len(features.keypoints) == 0:
             empty.append(name)
-        keypoints = Keypoints(
-            stored.keypoints,
-            stored.scores,
-            np.zeros(count, np.float32),  # sizes, angles, octaves: not stored, not written
-            np.full(count, -1, np.float32),
-            np.zeros(count, np.int32),
-        )
-        w, h = stored.image_size.tolist()
-        sink.put(name, ImageFeatures(keypoints, stored.descriptors, (w, h)))
+        sink.put(name, features)
     return empty
 
 

@@ -17,8 +17,8 @@ from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..atomic import atomic_write_text, prepare_output
-from ..locking import OutputLock
+from ..runtime.atomic import atomic_write_text, prepare_output
+from ..runtime.output_lock import OutputLock
 
 PLAN_FILE = "plan.json"
 

@@ -1,9 +1,10 @@
 """The shard tasks that run on the workers: each writes its shard's files and record.
 
-They call the single-machine functions on the shard: :func:`giftcli.extraction.
-extract_features` (bad images recorded, not raised) and :func:`giftcli.match_features.
-match_pairs`, each into a :class:`giftcli.h5io.StagedH5Writer`-backed sink, so a task
-rerun after its worker died resumes inside the shard.
+They call the single-machine functions on the shard:
+:func:`giftcli.features.extraction.extract_features` (bad images recorded, not raised)
+and :func:`giftcli.matching.match_pairs.match_pairs`, each into a sink backed by
+:class:`giftcli.io.staged_h5.StagedH5Writer`, so a task rerun after its worker died
+resumes inside the shard.
 """
 
 from __future__ import annotations
@@ -14,11 +15,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
 
-from ..detectors import make_detector
-from ..extraction import H5FeatureSink, extract_features, provenance
-from ..locking import OutputBusyError
-from ..match_features import H5FeatureSource, H5MatchSink, match_pairs
-from ..matching import MatchConfig
+from ..features.detectors import make_detector
+from ..features.extraction import extract_features, provenance
+from ..io.hdf5 import H5FeatureSink, H5FeatureSource, H5MatchSink
+from ..matching.match_pairs import match_pairs
+from ..matching.mutual_nn import MatchConfig
+from ..runtime.output_lock import OutputBusyError
 from .engine import ClusterError
 from .shards import Shard, ShardFiles
 from .workers import worker_descriptor

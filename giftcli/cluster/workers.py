@@ -3,7 +3,7 @@
 :class:`DescriptorPlugin` carries the weights file and its manifest entry (not a path:
 workers need not see the driver's weights folder). Dask hands it to every worker that
 joins the cluster, restarted ones included; each loads the model through
-:func:`giftcli.descriptors.make_descriptor`, which checks the file's sha256 against the
+:func:`giftcli.features.descriptors.load_descriptor`, which checks the file's sha256 against the
 manifest entry there, and the plugin checks that it is the sha256 the driver loaded.
 
 It also gives the worker process back glibc's adaptive ``malloc``: Dask's nanny starts
@@ -24,8 +24,8 @@ from pathlib import Path
 from distributed import WorkerPlugin, get_worker
 
 from .. import __version__
-from ..descriptors import LearnedDescriptor, SIFTDescriptor, make_descriptor
-from ..weights import WeightsError, read_manifest, sha256_file, weights_dir
+from ..features.descriptors import LearnedDescriptor, SIFTDescriptor, load_descriptor
+from ..model.weights import WeightsError, read_manifest, sha256_file, weights_dir
 from .engine import ClusterError
 
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
@@ -71,7 +71,7 @@ class DescriptorPlugin(WorkerPlugin):
         cls, descriptor: LearnedDescriptor | SIFTDescriptor, device: str, weights: Path | None
     ) -> DescriptorPlugin:
         """The plugin for a descriptor the driver built from the folder ``weights``
-        (default: :func:`giftcli.weights.weights_dir`).
+        (default: :func:`giftcli.model.weights.weights_dir`).
 
         Raises:
             WeightsError: the weights file changed since the driver loaded it.
@@ -118,7 +118,7 @@ class DescriptorPlugin(WorkerPlugin):
                 directory = Path(folder)
                 (directory / "manifest.json").write_text(json.dumps({self.name: self.entry}))
                 (directory / self.entry["file"]).write_bytes(self.weights)
-            descriptor = make_descriptor(self.name, self.device, directory, self.precision)
+            descriptor = load_descriptor(self.name, self.device, directory, self.precision)
         if descriptor.sha256 != self.sha256:
             raise WeightsError(
                 f"{self.name}: a worker loaded weights with sha256 {descriptor.sha256}, "

@@ -14,10 +14,24 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..images import read_image, resize_max, to_gray
-from ..synthetic import project_points, truncated_normal, warp_homography
-from .homography_modes import AUTHORS_MODES, MotionMode, local_scale_rotation, sample_homography
+from ..data.synthetic_views import project_points, truncated_normal, warp_homography
+from ..io.images import read_image, resize_max, to_gray
+from ..model.group_sampling import GroupGrid
+from .homography_modes import AUTHORS_MODES, MotionMode, local_scale_rotation, sample_motion
 from .photometric import augment
+
+DOG_SIZES = (1.82, 1.98, 2.14, 2.39, 2.61, 2.95, 3.39, 4.15, 5.18, 8.04, 29.12)
+"""DoG keypoint diameters in px at 11 evenly spaced quantiles, 1 % to 99 %: DoG (1024
+keypoints) on the 111 training images at 480x360, the test size (docs/model.md)."""
+
+
+def draw_sizes(table: tuple[float, ...], count: int, rng: np.random.Generator) -> np.ndarray:
+    """``count`` sizes whose quantiles are ``table`` (evenly spaced), log-linear between.
+
+    A two-entry table ``(lo, hi)`` is the log-uniform distribution on ``[lo, hi]``.
+    """
+    logs = np.log2(np.asarray(table, np.float64))
+    return 2.0 ** np.interp(rng.uniform(0.0, 1.0, count), np.linspace(0, 1, len(logs)), logs)
 
 
 @dataclass(frozen=True)
@@ -36,6 +50,8 @@ class SampleConfig:
     modes: tuple[MotionMode, ...] = AUTHORS_MODES
     window_noise: tuple[float, float] = (0.1, 10.0)
     """Detector error of simulated detections: std in octaves and in degrees."""
+    window_sizes: tuple[float, ...] = DOG_SIZES
+    """Simulated detector sizes in px at evenly spaced quantiles (see :func:`draw_sizes`)."""
 
 
 @dataclass
@@ -75,11 +91,6 @@ class Detections:
     angles1: np.ndarray
 
 
-SIMULATED_SIZES = (1.8, 14.4)
-"""Range of simulated DoG diameters in px (log-uniform): the 5-95 % range of DoG
-sizes on the validation images (benchmarks/dog_geometry.py, docs/model.md)."""
-
-
 def simulate_detections(
     sample: TrainingSample, cfg: SampleConfig, rng: np.random.Generator
 ) -> Detections:
@@ -91,13 +102,12 @@ def simulate_detections(
     random ones. Group windows placed from these see what inference will see.
     """
     n, g = len(sample.points0), len(sample.grid1)
-    lo, hi = np.log2(SIMULATED_SIZES)
     noise_oct, noise_deg = cfg.window_noise
-    sizes0 = 2.0 ** rng.uniform(lo, hi, n)
+    sizes0 = draw_sizes(cfg.window_sizes, n, rng)
     angles0 = rng.uniform(0.0, 360.0, n)
     sizes1 = sizes0 * sample.local_scale * 2.0 ** rng.normal(0.0, noise_oct, n)
     angles1 = (angles0 + sample.local_angle + rng.normal(0.0, noise_deg, n)) % 360.0
-    grid_sizes = 2.0 ** rng.uniform(lo, hi, g)
+    grid_sizes = draw_sizes(cfg.window_sizes, g, rng)
     grid_angles = rng.uniform(0.0, 360.0, g)
     return Detections(
         sizes0,
@@ -155,15 +165,15 @@ def _harris_points(
 
 
 def make_sample(
-    pool: ImagePool, index: int, cfg: SampleConfig, rng: np.random.Generator, grid_scales: float
+    pool: ImagePool, index: int, cfg: SampleConfig, rng: np.random.Generator, grid: GroupGrid
 ) -> TrainingSample | None:
     """Build the sample of image ``index``; ``None`` when no point lands in image 1.
 
-    ``grid_scales`` is the group grid's scale step, used to turn the local scale of
-    H into integer scale offsets (``round(log(scale) / log(step))``).
+    The local scale and rotation of H become integer offsets on the group ``grid``
+    (``round(log(scale) / log(scale_step))``, ``round(angle / rotation_step)``).
     """
     img0 = _crop_resize(pool.images[index], cfg, rng)
-    H, _ = sample_homography(cfg.width, cfg.height, rng, cfg.modes)
+    H, _ = sample_motion(cfg.width, cfg.height, rng, cfg.modes)
     other = (index + 1 + int(rng.integers(0, len(pool) - 1))) % len(pool)
     background = _crop_resize(pool.images[other], cfg, rng)
     img1 = warp_homography(img0, H, (cfg.width, cfg.height), background)
@@ -173,8 +183,8 @@ def make_sample(
     points1 = project_points(H, points0)
     points1 = points1 + truncated_normal(rng, 0.0, cfg.label_noise_px / 2, points1.shape)
     scale, angle = local_scale_rotation(H, points0)
-    scale_offset = np.rint(np.log(scale) / np.log(grid_scales)).astype(np.int64)
-    rotation_offset = np.rint(angle / 45.0).astype(np.int64)
+    scale_offset = np.rint(np.log(scale) / np.log(grid.scale_step)).astype(np.int64)
+    rotation_offset = np.rint(angle / grid.rotation_step).astype(np.int64)
     step = cfg.grid_interval
     ox, oy = rng.uniform(0, step, 2)
     xs = np.arange(ox, cfg.width, step)

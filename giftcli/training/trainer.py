@@ -14,41 +14,33 @@ validation score, and the best-scoring weights are what gets shipped.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..atomic import atomic_write_text
-from ..group_features import group_features_from_warps
-from ..group_sampling import GIFT_GRID, GroupGrid, warp_group
-from ..models import GIFTModel, VCNNModel, build_model, cnn_descriptors, describe_with_cnn
-from ..networks import VanillaCNN
-from ..precision import DTYPES
-from ..progress import progress_bar
-from ..weights import ARCHITECTURES, register_weights, save_torch_atomic
-from .samples import ImagePool, SampleConfig, TrainingSample, make_sample, simulate_detections
+from ..model.descriptor_models import ModelSettings, VCNNModel, build_model, describe_with_cnn
+from ..model.group_sampling import GIFT_GRID
+from ..model.precision import DTYPES
+from ..model.weights import ARCHITECTURES, register_weights, save_torch_atomic
+from ..runtime.atomic import atomic_write_text
+from ..runtime.progress import progress_bar
+from .loss_terms import stage1_terms, stage2_terms, vcnn_terms
+from .run_folder import RunFolder
+from .samples import ImagePool, SampleConfig, make_sample
 from .schedule import exclusion_radius, learning_rate
 from .triplet_loss import (
     MARGIN,
-    exclusion_mask,
-    mine_violator,
-    squared_distances,
     triplet_loss,
 )
 
 logger = logging.getLogger("giftcli")
 
 STAGE_IDS = {"stage1": 1, "stage2": 2, "vcnn": 3}
-
-Mining = tuple[float, str, torch.Generator]
-"""(margin, rule, generator) of the negative mining, see :func:`mine_violator`."""
 
 
 @dataclass
@@ -70,124 +62,25 @@ class TrainConfig:
     val_pairs_per_split: int = 8
     val_keypoints: int = 512
     checkpoint_every: int = 25
+    window_reference_size: float | None = None
+    """Detector windows: the keypoint diameter (px) whose window starts at full
+    resolution; None keeps the architecture's."""
     sample: SampleConfig = field(default_factory=SampleConfig)
+
+    def model_settings(self) -> ModelSettings:
+        """The architecture of ``model`` with this run's window settings."""
+        settings = ARCHITECTURES[self.model]
+        if self.window_reference_size is None:
+            return settings
+        if settings.window.mode != "detector":
+            raise ValueError(f"{self.model} has fixed group windows: no reference size to set")
+        window = replace(settings.window, reference_size=self.window_reference_size)
+        return replace(settings, window=window)
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["sample"]["modes"] = {m["name"]: m["probability"] for m in d["sample"]["modes"]}
         return d
-
-
-def _match_cells(sample: TrainingSample, device: torch.device) -> torch.Tensor:
-    origin = sample.grid1[0]
-    cells = (sample.points1 - origin) / sample.grid_step
-    return torch.as_tensor(cells, dtype=torch.float32, device=device)
-
-
-def _stage1_terms(
-    extractor: VanillaCNN,
-    sample: TrainingSample,
-    grid: GroupGrid,
-    radius: float,
-    mining: Mining,
-    device: torch.device,
-    dtype: torch.dtype,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Triplet terms on raw group features, every group element aligned by the offsets."""
-    n = len(sample.points0)
-    warps0 = warp_group(sample.image0, sample.points0, grid)
-    g0 = group_features_from_warps(extractor, warps0, device, dtype=dtype)
-    points1 = np.concatenate([sample.points1, sample.grid1])
-    warps1 = warp_group(sample.image1, points1, grid)
-    g1 = group_features_from_warps(extractor, warps1, device, dtype=dtype)
-    anchors_src, positives, candidates = g0.permute(0, 2, 3, 1), g1[:n], g1[n:]
-    positives = positives.permute(0, 2, 3, 1)  # (N, S, R, C)
-    candidates = candidates.permute(0, 2, 3, 1)  # (G, S, R, C)
-    ns, nr = grid.num_scales, grid.num_rotations
-    ds = torch.as_tensor(sample.scale_offset, device=device)[:, None, None]
-    dr = torch.as_tensor(sample.rotation_offset, device=device)[:, None, None]
-    s_src = torch.arange(ns, device=device)[None, :, None] + ds
-    r_src = torch.arange(nr, device=device)[None, None, :] + dr
-    valid = (s_src >= 0) & (s_src < ns)
-    if grid.cyclic:
-        r_src = r_src % nr
-    else:
-        valid = valid & (r_src >= 0) & (r_src < nr)
-    idx = torch.arange(n, device=device)[:, None, None]
-    anchors = anchors_src[idx, s_src.clamp(0, ns - 1), r_src.clamp(0, nr - 1)]  # (N, S, R, C)
-    excluded = exclusion_mask(_match_cells(sample, device), sample.grid_shape, radius)
-    d_pos2_all = (anchors - positives).pow(2).sum(-1)  # (N, S, R)
-    pos_terms, neg_terms, actives = [], [], []
-    for s in range(ns):
-        for r in range(nr):
-            a, cand = anchors[:, s, r], candidates[:, s, r]
-            d_pos2 = d_pos2_all[:, s, r]
-            with torch.no_grad():
-                d_neg2 = squared_distances(a, cand)
-            sel, active = mine_violator(d_pos2.detach(), d_neg2, excluded, *mining)
-            pos_terms.append(d_pos2)
-            neg_terms.append((a - cand[sel]).pow(2).sum(-1))
-            actives.append(active & valid[:, s, r])
-    return torch.cat(pos_terms), torch.cat(neg_terms), torch.cat(actives)
-
-
-def _descriptor_terms(
-    e0: torch.Tensor,
-    e1: torch.Tensor,
-    cand: torch.Tensor,
-    embed_selected,
-    sample: TrainingSample,
-    radius: float,
-    mining: Mining,
-    device: torch.device,
-):
-    """Triplet terms on descriptors; ``embed_selected(index)`` gives negatives with grad."""
-    d_pos2 = (e0 - e1).pow(2).sum(-1)
-    excluded = exclusion_mask(_match_cells(sample, device), sample.grid_shape, radius)
-    d_neg2 = squared_distances(e0.detach(), cand)
-    sel, active = mine_violator(d_pos2.detach(), d_neg2, excluded, *mining)
-    neg = embed_selected(sel)
-    return d_pos2, (e0 - neg).pow(2).sum(-1), active
-
-
-def _stage2_terms(
-    model: GIFTModel,
-    sample: TrainingSample,
-    radius,
-    mining,
-    side_rng: np.random.Generator,
-    config: SampleConfig,
-    device,
-    dtype,
-):
-    """Descriptor triplet terms; ``detector`` windows are placed by simulated detections."""
-    n = len(sample.points0)
-    sizes0 = angles0 = sizes1 = angles1 = None
-    if model.settings.window.mode == "detector":
-        det = simulate_detections(sample, config, side_rng)
-        sizes0, angles0, sizes1, angles1 = det.sizes0, det.angles0, det.sizes1, det.angles1
-    points1 = np.concatenate([sample.points1, sample.grid1])
-    g0 = model.window_features(sample.image0, sample.points0, sizes0, angles0, dtype=dtype)
-    g1 = model.window_features(sample.image1, points1, sizes1, angles1, dtype=dtype)
-    g0, g1 = g0.to(dtype), g1.to(dtype)
-    with torch.no_grad():
-        cand = model.embedder(g1[n:])
-    e0, e1 = model.embedder(g0), model.embedder(g1[:n])
-    return _descriptor_terms(
-        e0, e1, cand, lambda sel: model.embedder(g1[n:][sel]), sample, radius, mining, device
-    )
-
-
-def _vcnn_terms(model: VCNNModel, sample: TrainingSample, radius, mining, device, dtype):
-    n = len(sample.points0)
-    e0 = cnn_descriptors(model.extractor, sample.image0, sample.points0, dtype)
-    both = cnn_descriptors(
-        model.extractor, sample.image1, np.concatenate([sample.points1, sample.grid1]), dtype
-    )
-    e1, cand = both[:n], both[n:]
-    return _descriptor_terms(
-        e0, e1, cand.detach(), lambda sel: cand[sel], sample, radius, mining, device
-    )
 
 
 class _StageDescriptor:
@@ -222,12 +115,12 @@ class Trainer:
         self.device = device
         self.stage1_from = stage1_from
         self.progress = progress
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.run = RunFolder(self.run_dir)
         self.val_pairs = self._load_val(val_dir) if val_dir else []
         self.pool: ImagePool | None = None
 
     def _load_val(self, val_dir: Path) -> list:
-        from ..pair_sets import load_pairs
+        from ..data.homography_pairs import load_pairs
 
         pairs = load_pairs(val_dir)
         per_split: dict[str, list] = {}
@@ -240,8 +133,8 @@ class Trainer:
         """Mean PCK@5 over the validation splits (None without a validation set)."""
         if not self.val_pairs:
             return None
-        from ..detectors import DoGDetector
-        from ..pck import evaluate_pck
+        from ..evaluation.pck import evaluate_pck
+        from ..features.detectors import DoGDetector
 
         report = evaluate_pck(
             self.val_pairs,
@@ -260,37 +153,6 @@ class Trainer:
         )
         return float(np.mean(list(splits.values()))) if splits else None
 
-    # ----------------------------------------------------------------- checkpoints
-    def _ckpt_path(self, stage: str) -> Path:
-        return self.run_dir / f"{stage}-last.pt"
-
-    def _best_path(self, stage: str) -> Path:
-        return self.run_dir / f"{stage}-best.pt"
-
-    def _log(self, row: dict) -> None:
-        path = self.run_dir / "log.csv"
-        new = not path.exists()
-        with open(path, "a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(row))
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
-
-    def _truncate_log(self, stage: str, step: int) -> None:
-        """Drop log rows past the checkpoint being resumed from."""
-        path = self.run_dir / "log.csv"
-        if not path.exists():
-            return
-        with open(path, newline="") as f:
-            rows = list(csv.DictReader(f))
-        keep = [r for r in rows if not (r["stage"] == stage and int(r["step"]) > step)]
-        if keep:
-            out = io.StringIO()
-            writer = csv.DictWriter(out, fieldnames=list(keep[0]))
-            writer.writeheader()
-            writer.writerows(keep)
-            atomic_write_text(path, out.getvalue())
-
     # ----------------------------------------------------------------- loop
     def _run_stage(
         self,
@@ -305,20 +167,19 @@ class Trainer:
         cfg = self.config
         optim = torch.optim.Adam(params, lr=cfg.lr_max)
         start, best = 0, None
-        ckpt = self._ckpt_path(stage)
+        ckpt = self.run.checkpoint(stage)
         if resume and ckpt.exists():
             state = torch.load(ckpt, map_location="cpu", weights_only=True)
             module.load_state_dict(state["model"])
             optim.load_state_dict(state["optim"])
             start, best = int(state["step"]), state["best"]
             best = None if best is None or np.isnan(best) else float(best)
-            self._truncate_log(stage, start)
+            self.run.truncate_log(stage, start)
             logger.info("%s: resuming at step %d", stage, start)
         if start >= steps:
             return best
         if self.pool is None:
             self.pool = ImagePool(self.image_paths, cfg.pool_max_side)
-        grid_step = GIFT_GRID.scale_step
         stage_id = STAGE_IDS[stage]
         t_last = time.time()
         with progress_bar(range(start, steps), stage, self.progress) as bar:
@@ -334,7 +195,7 @@ class Trainer:
                     sample = None
                     while sample is None:
                         index = int(rng.integers(len(self.pool)))
-                        sample = make_sample(self.pool, index, cfg.sample, rng, grid_step)
+                        sample = make_sample(self.pool, index, cfg.sample, rng, GIFT_GRID)
                     mining_rng = torch.Generator().manual_seed(int(rng.integers(2**62)))
                     side_rng = np.random.default_rng([cfg.seed, stage_id, step, b, 1])
                     mining = (cfg.margin, cfg.mining, mining_rng)
@@ -356,7 +217,7 @@ class Trainer:
                     if val is not None and (best is None or val > best):
                         best = val
                         save_torch_atomic(
-                            self._best_path(stage),
+                            self.run.best(stage),
                             {"model": module.state_dict(), "step": done, "val": val},
                         )
                     logger.info(
@@ -367,7 +228,7 @@ class Trainer:
                         best if best is not None else float("nan"),
                     )
                 now = time.time()
-                self._log(
+                self.run.log(
                     {
                         "stage": stage,
                         "step": done,
@@ -394,7 +255,7 @@ class Trainer:
 
     def _finish_stage(self, stage: str, module: torch.nn.Module) -> None:
         """Load the best validated weights of a stage (the last ones without validation)."""
-        best = self._best_path(stage)
+        best = self.run.best(stage)
         if best.exists():
             module.load_state_dict(torch.load(best, map_location="cpu", weights_only=True)["model"])
 
@@ -402,12 +263,11 @@ class Trainer:
         """Train every stage, register the best weights at ``output``; returns provenance."""
         cfg = self.config
         torch.manual_seed(cfg.seed)
-        model = build_model(ARCHITECTURES[cfg.model]).to(self.device)
+        model = build_model(cfg.model_settings()).to(self.device)
         dtype = DTYPES[cfg.precision]
-        atomic_write_text(self.run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2))
-        atomic_write_text(
-            self.run_dir / "data_list.txt", "\n".join(str(p) for p in self.image_paths) + "\n"
-        )
+        config_text = json.dumps(cfg.to_dict(), indent=2)
+        data_text = "\n".join(str(p) for p in self.image_paths) + "\n"
+        self.run.start(config_text, data_text, resume)
         t0 = time.time()
         scores: dict[str, float | None] = {}
         if isinstance(model, VCNNModel):
@@ -417,7 +277,7 @@ class Trainer:
                 model,
                 model.parameters(),
                 steps,
-                lambda s, r, m, _: _vcnn_terms(model, s, r, m, self.device, dtype),
+                lambda s, r, m, _: vcnn_terms(model, s, r, m, self.device, dtype),
                 lambda img, kp: describe_with_cnn(model.extractor, img, kp.xy, dtype),
                 resume,
             )
@@ -433,7 +293,7 @@ class Trainer:
                     model.extractor,
                     model.extractor.parameters(),
                     cfg.stage1_steps,
-                    lambda s, r, m, _: _stage1_terms(
+                    lambda s, r, m, _: stage1_terms(
                         model.extractor, s, GIFT_GRID, r, m, self.device, dtype
                     ),
                     lambda img, kp: describe_with_cnn(model.extractor, img, kp.xy, dtype),
@@ -449,7 +309,7 @@ class Trainer:
                 model.embedder,
                 model.embedder.parameters(),
                 cfg.stage2_steps,
-                lambda s, r, m, side: _stage2_terms(
+                lambda s, r, m, side: stage2_terms(
                     model, s, r, m, side, cfg.sample, self.device, dtype
                 ),
                 lambda img, kp: model.describe(img, kp.xy, kp.sizes, kp.angles, dtype=dtype),
