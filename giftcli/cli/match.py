@@ -37,8 +37,6 @@ from .policy import logger, setup_logging, usage_error
     metavar="N",
     help="each image with the next N images in order (video)",
 )
-@cluster_option
-@shard_size_option
 @quiet_option
 def pairs(source: Path, output: Path, exhaustive: bool, sequential: int | None, quiet: bool):
     """Write a pairs file for the images of SOURCE.
