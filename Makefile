@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --upgrade pip
 	$(BIN)/pip install -c constraints.txt torch
-	$(BIN)/pip install -c constraints.txt -e '.[dev]'
+	$(BIN)/pip install -c constraints.txt -e '.[dev,cluster]'
 	touch $(STAMP)
 
 # Debian's COLMAP (3.8 on Debian 12) for the checks that run the real `colmap` on gift's
@@ -49,6 +49,7 @@ bench: install data
 	$(BIN)/python benchmarks/quality.py
 	$(BIN)/python benchmarks/scale_identity.py
 	$(BIN)/python benchmarks/dog_geometry.py
+	$(BIN)/python benchmarks/cluster.py
 
 clean:
 	rm -rf $(VENV) results build dist

@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
+if TYPE_CHECKING:
+    from ..cluster.engine import ClusterSpec
+
 from ..features.presets import PRESETS
 from .options import (
+    cluster_option,
     colmap_schema_option,
     descriptor_choice,
     detector_option,
@@ -16,6 +21,7 @@ from .options import (
     output_file,
     precision_option,
     quiet_option,
+    shard_size_option,
     weights_option,
 )
 from .policy import fail, logger, setup_logging, usage_error
@@ -80,6 +86,8 @@ SETTINGS = ("descriptor", "detector", "max_keypoints", "grid_step", "resize_max"
 @device_option
 @precision_option
 @click.option("--overwrite", is_flag=True, help="recompute every image, replace the output")
+@cluster_option
+@shard_size_option
 @quiet_option
 @click.pass_context
 def extract(
@@ -95,6 +103,8 @@ def extract(
     device: str,
     precision: str,
     overwrite: bool,
+    cluster: ClusterSpec | None,
+    shard_size: int | None,
     quiet: bool,
     **settings: object,
 ) -> None:
@@ -108,6 +118,8 @@ def extract(
         usage_error("give an output: -o feats.h5 and/or --colmap-db db.db")
     if colmap_schema is not None and colmap_db is None:
         usage_error("--colmap-schema needs --colmap-db")
+    if shard_size is not None and cluster is None:
+        usage_error("--shard-size needs --cluster")
     given = {
         k: v
         for k, v in settings.items()
@@ -126,6 +138,8 @@ def extract(
         max_memory_gb=max_memory,
         overwrite=overwrite,
         progress=not quiet,
+        cluster=cluster,
+        shard_size=shard_size,
     )
     logger.info(
         "extracted %d image(s), skipped %d already done, %d without keypoints, %d failed",

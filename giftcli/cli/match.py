@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
+if TYPE_CHECKING:
+    from ..cluster.engine import ClusterSpec
+
 from .options import (
+    cluster_option,
     colmap_logging,
     colmap_schema_option,
     device_option,
@@ -16,6 +21,7 @@ from .options import (
     overwrite_option,
     quiet_option,
     ratio_option,
+    shard_size_option,
     verify_error_option,
 )
 from .policy import logger, setup_logging, usage_error
@@ -65,6 +71,8 @@ def pairs(source: Path, output: Path, exhaustive: bool, sequential: int | None, 
 @verify_error_option
 @device_option
 @overwrite_option
+@cluster_option
+@shard_size_option
 @quiet_option
 def match(
     features: Path | None,
@@ -78,6 +86,8 @@ def match(
     verify_max_error: float,
     device: str,
     overwrite: bool,
+    cluster: ClusterSpec | None,
+    shard_size: int | None,
     quiet: bool,
 ) -> None:
     """Mutual nearest-neighbour matching of FEATURES over image pairs."""
@@ -92,6 +102,10 @@ def match(
         usage_error("give an output: -o matches.h5 and/or --colmap-db db.db")
     if colmap_schema is not None and colmap_db is None:
         usage_error("--colmap-schema needs --colmap-db")
+    if shard_size is not None and cluster is None:
+        usage_error("--shard-size needs --cluster")
+    if cluster is not None and features is None:
+        usage_error("--cluster matches a features file: give FEATURES (from gift extract -o)")
     if colmap_db is not None:
         colmap_logging(quiet)
     report = run_match(
@@ -106,6 +120,8 @@ def match(
         device=device,
         overwrite=overwrite,
         progress=not quiet,
+        cluster=cluster,
+        shard_size=shard_size,
     )
     logger.info(
         "matched %d pair(s) (median %d matches), skipped %d already done",

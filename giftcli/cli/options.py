@@ -69,3 +69,26 @@ def colmap_logging(quiet: bool) -> None:
     import pycolmap
 
     pycolmap.logging.minloglevel = 2 if quiet else 1
+
+
+def _parse_cluster(_ctx, _param, value: str | None):
+    from ..cluster.engine import ClusterSpec
+
+    try:
+        return None if value is None else ClusterSpec.parse(value)
+    except ValueError as e:
+        raise click.BadParameter(str(e)) from e
+
+
+cluster_option = click.option(
+    "--cluster",
+    metavar="local:N|tcp://HOST:PORT",
+    callback=_parse_cluster,
+    help="run on a Dask cluster: N local worker processes, or the scheduler at that "
+    "address (needs gift[cluster]; see docs/usage.md, Large collections)",
+)
+shard_size_option = click.option(
+    "--shard-size",
+    type=click.IntRange(min=1),
+    help="with --cluster: images (extract, default 16) or pairs (match, default 500) per task",
+)

@@ -4,10 +4,12 @@ a COLMAP database."""
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -25,6 +27,9 @@ from ..types import Descriptor, Detector, Features, FeatureSink
 from .descriptors import load_descriptor
 from .detectors import GridDetector, make_detector
 from .presets import PRESETS, ExtractSettings
+
+if TYPE_CHECKING:
+    from ..cluster.engine import ClusterSpec
 
 logger = logging.getLogger("giftcli")
 
@@ -205,6 +210,8 @@ def extract(
     max_memory_gb: float | None = None,
     overwrite: bool = False,
     progress: bool = False,
+    cluster: ClusterSpec | str | None = None,
+    shard_size: int | None = None,
 ) -> ExtractReport:
     """Extract the features of a folder of images into a features file (``output``),
     a COLMAP database (``colmap_db``), or both; a rerun resumes.
@@ -218,6 +225,8 @@ def extract(
         device, precision: where and in which precision learned descriptors run.
         max_memory_gb: refuse images whose description would need more (CPU only).
         overwrite: recompute every image and replace the outputs.
+        cluster, shard_size: run on this Dask cluster (``local:N``, ``tcp://HOST:PORT``),
+            ``shard_size`` images a task (:func:`giftcli.cluster.driver.extract_on_cluster`).
 
     Returns:
         The report, with the outputs it wrote (``output``, ``database``). Images that
@@ -255,7 +264,19 @@ def extract(
             opened.pop_all()
         sink = sinks[0] if len(sinks) == 1 else TeeSink(sinks)
         budget = None if max_memory_gb is None else int(max_memory_gb * GB)
-        report = extract_features(
+        run = extract_features
+        if cluster is not None:
+            from ..cluster.driver import extract_on_cluster
+
+            run = functools.partial(
+                extract_on_cluster,
+                cluster,
+                output or colmap_db,
+                weights=weights,
+                overwrite=overwrite,
+                shard_size=shard_size,
+            )
+        report = run(
             image_dir, sink, detector, descriptor, settings.resize_max, image_list, progress, budget
         )
     report.output, report.database = output, colmap_db

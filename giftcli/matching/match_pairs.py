@@ -15,6 +15,7 @@ import functools
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
@@ -30,6 +31,9 @@ from ..runtime.progress import progress_bar
 from ..types import FeatureSource, MatchSink, Pair
 from .mutual_nn import MatchConfig, mutual_nn_match
 from .pairs import dedup_pairs, pairs_exhaustive, read_pairs
+
+if TYPE_CHECKING:
+    from ..cluster.engine import ClusterSpec
 
 logger = logging.getLogger("giftcli")
 
@@ -116,6 +120,8 @@ def match(
     device: torch.device | str = "auto",
     overwrite: bool = False,
     progress: bool = False,
+    cluster: ClusterSpec | str | None = None,
+    shard_size: int | None = None,
 ) -> MatchReport:
     """Match image pairs of a features file (or of the features in ``colmap_db``) into a
     matches file (``output``), the database, or both; a rerun resumes.
@@ -131,6 +137,9 @@ def match(
         descriptor: refuse features made with another descriptor.
         device: where the distances are computed.
         overwrite: rematch every pair and replace ``output``.
+        cluster, shard_size: run on this Dask cluster (``local:N``, ``tcp://HOST:PORT``),
+            ``shard_size`` pairs a task; needs ``features``
+            (:func:`giftcli.cluster.driver.match_on_cluster`).
 
     Returns:
         The report, with the outputs it wrote (``output``, ``database``).
@@ -143,6 +152,8 @@ def match(
         raise ValueError("give a features file, or a COLMAP database to match the features of")
     if output is None and colmap_db is None:
         raise ValueError("give an output: a matches file and/or a COLMAP database")
+    if cluster is not None and features is None:
+        raise ValueError("a cluster matches a features file: give features (gift extract -o)")
     if output is not None and features is not None and output.resolve() == features.resolve():
         raise MatchInputError(f"{output}: the matches would overwrite the features; choose another")
     device = resolve_device(device) if isinstance(device, str) else device
@@ -172,6 +183,17 @@ def match(
                 counts = {n: shapes[n][0] for p in pair_list for n in p}
                 sinks.append(ColmapMatchSink(colmap_db, counts, verification))
             opened.pop_all()
-        report = match_pairs(source, pair_list, sinks, config, device, progress)
+        run = match_pairs
+        if cluster is not None:
+            from ..cluster.driver import match_on_cluster
+
+            run = functools.partial(
+                match_on_cluster,
+                cluster,
+                output or colmap_db,
+                overwrite=overwrite,
+                shard_size=shard_size,
+            )
+        report = run(source, pair_list, sinks, config, device, progress)
     report.output, report.database = output, colmap_db
     return report
