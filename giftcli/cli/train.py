@@ -112,6 +112,19 @@ from .policy import fail, logger, setup_logging
     "[default: the architecture's, 3.0]",
 )
 @click.option(
+    "--window-scale-step",
+    type=click.FloatRange(min=0.0, max=1.0, min_open=True, max_open=True),
+    default=None,
+    help="gift-dw: scale ratio between the levels of a window (0.7071: half octaves, "
+    "a window spans 2 octaves) [default: the architecture's, 0.5]",
+)
+@click.option(
+    "--window-depth",
+    type=click.IntRange(min=5),
+    default=None,
+    help="gift-dw: scale levels of the sampled pyramid [default: the architecture's, 8]",
+)
+@click.option(
     "--window-sizes",
     type=str,
     default=None,
@@ -145,6 +158,8 @@ def train(
     resume: bool,
     window_noise: tuple[float, float],
     window_reference_size: float | None,
+    window_scale_step: float | None,
+    window_depth: int | None,
     window_sizes: str | None,
     device: str,
     precision: str,
@@ -182,6 +197,8 @@ def train(
         checkpoint_every=checkpoint_every,
         mining=mining,
         window_reference_size=window_reference_size,
+        window_scale_step=window_scale_step,
+        window_depth=window_depth,
         precision=resolve_precision(precision, resolve_device(device)),
         sample=SampleConfig(
             width=width,

@@ -47,6 +47,8 @@ class RunFolder:
                     continue
                 if name == "config.json":
                     changed = changed_settings(json.loads(path.read_text()), json.loads(text))
+                    if not changed:  # only settings added since, at their neutral None
+                        continue
                     what = ", ".join(f"{k}: {old} -> {new}" for k, old, new in changed[:3])
                 else:
                     what = "another list of training images"

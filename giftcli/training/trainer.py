@@ -65,17 +65,29 @@ class TrainConfig:
     window_reference_size: float | None = None
     """Detector windows: the keypoint diameter (px) whose window starts at full
     resolution; None keeps the architecture's."""
+    window_scale_step: float | None = None
+    """Detector windows: the scale ratio between the embedder's levels (0.5: octaves,
+    0.7071: half octaves); None keeps the architecture's."""
+    window_depth: int | None = None
+    """Detector windows: scale levels of the sampled pyramid; None keeps the architecture's."""
     sample: SampleConfig = field(default_factory=SampleConfig)
 
     def model_settings(self) -> ModelSettings:
         """The architecture of ``model`` with this run's window settings."""
         settings = ARCHITECTURES[self.model]
-        if self.window_reference_size is None:
+        changes = {
+            "reference_size": self.window_reference_size,
+            "depth": self.window_depth,
+        }
+        changes = {k: v for k, v in changes.items() if v is not None}
+        if not changes and self.window_scale_step is None:
             return settings
         if settings.window.mode != "detector":
-            raise ValueError(f"{self.model} has fixed group windows: no reference size to set")
-        window = replace(settings.window, reference_size=self.window_reference_size)
-        return replace(settings, window=window)
+            raise ValueError(f"{self.model} has fixed group windows: no window settings to set")
+        grid = settings.grid
+        if self.window_scale_step is not None:
+            grid = replace(grid, scale_step=self.window_scale_step)
+        return replace(settings, grid=grid, window=replace(settings.window, **changes))
 
     def to_dict(self) -> dict:
         d = asdict(self)
