@@ -11,8 +11,8 @@ what it wrote (docs/usage.md, "Using the Python API")::
     evaluate_poses posed images (+ features, matches) -> pose errors, CSV and JSON
     load_descriptor, make_detector: describe an image's keypoints yourself
 
-``PRESETS`` names the common extraction settings (``PRESETS["gift-dog-4k"]`` is
-``gift extract``'s default). Importing gift sets its CPU runtime defaults
+``PRESETS`` names the common extraction settings (``PRESETS[DEFAULT_PRESET]``,
+``"gift-dw-dog-4k"``, is ``gift extract``'s default). Importing gift sets its CPU runtime defaults
 (:mod:`giftcli.runtime.cpu_defaults`) where the environment does not, before torch loads.
 """
 
@@ -26,7 +26,7 @@ from .evaluation.pose_eval import PoseEvalConfig, PoseEvalReport, evaluate_poses
 from .features.descriptors import DESCRIPTORS, load_descriptor
 from .features.detectors import DETECTORS, make_detector
 from .features.extraction import ExtractReport, extract
-from .features.presets import PRESETS, ExtractSettings
+from .features.presets import DEFAULT_PRESET, PRESETS, ExtractSettings
 from .io.colmap.importer import ImportReport, import_colmap
 from .io.hdf5 import read_features, read_matches
 from .io.images import read_image
@@ -37,6 +37,7 @@ from .sfm.reconstruction import ReconstructionReport, reconstruct
 from .types import Features, Keypoints
 
 __all__ = [
+    "DEFAULT_PRESET",
     "DESCRIPTORS",
     "DETECTORS",
     "PRESETS",

@@ -21,7 +21,8 @@ def doc_scripts() -> list[str]:
 def test_the_api_exports_what_a_script_uses():
     for name in giftcli.__all__:
         assert hasattr(giftcli, name), name
-    assert giftcli.PRESETS["gift-dog-4k"] == giftcli.ExtractSettings()  # extract's default
+    assert giftcli.PRESETS[giftcli.DEFAULT_PRESET] == giftcli.ExtractSettings()  # the default
+    assert giftcli.ExtractSettings().descriptor == "gift-dw"
     assert {p.descriptor for p in giftcli.PRESETS.values()} <= set(giftcli.DESCRIPTORS)
 
 

@@ -35,7 +35,16 @@ from giftcli.io.staged_h5 import list_h5_names, read_attrs
 from giftcli.model.weights import WeightsError, read_manifest
 
 DATA = Path(__file__).parent / "data"
-SETTINGS = ["--max-keypoints", "60", "--resize-max", "240", "--precision", "fp32"]
+SETTINGS = [
+    "--descriptor",
+    "gift",
+    "--max-keypoints",
+    "60",
+    "--resize-max",
+    "240",
+    "--precision",
+    "fp32",
+]
 GIFT = [sys.executable, "-m", "giftcli"]
 
 

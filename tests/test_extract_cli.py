@@ -59,7 +59,7 @@ def assert_valid_features(path: Path, name: str, image_size: tuple[int, int], di
 
 def test_extract_writes_hloc_layout(weights_env, random_weights_dir, image_dir, tmp_path):
     out = tmp_path / "feats.h5"
-    result = run(image_dir, "-o", out, *FAST)
+    result = run(image_dir, "-o", out, "--descriptor", "gift", *FAST)
     assert result.exit_code == 0, result.output
     names = list_images(image_dir)
     assert list_h5_names(out) == names == ["a.jpg", "seq/b.png", "seq/deeper/C.PNG"]
@@ -168,7 +168,7 @@ def test_no_weights_says_how_to_get_them(monkeypatch, image_dir, tmp_path):
     assert result.exit_code == 1
     message = result.stderr.strip()
     assert len(message.splitlines()) == 1 and "Traceback" not in message
-    assert "no weights for 'gift'" in message and "gift train" in message
+    assert "no weights for 'gift-dw'" in message and "gift train" in message
     assert WEIGHTS_ENV in message
 
 
@@ -185,7 +185,7 @@ def test_rerun_skips_done_images_unless_overwrite(weights_env, image_dir, tmp_pa
     assert result.exit_code == 0
     assert len(read_features(out, "a.jpg").keypoints) == 10 < len(first.keypoints)
     result = run(image_dir, "-o", out, "--descriptor", "sift", "--max-keypoints", "10", "-q")
-    assert result.exit_code == 1 and "was made with descriptor='gift'" in result.stderr
+    assert result.exit_code == 1 and "was made with descriptor='gift-dw'" in result.stderr
 
 
 def test_python_m_giftcli_help():

@@ -36,7 +36,13 @@ from giftcli.runtime.output_lock import OutputBusyError, OutputLock
 
 GIFT = [sys.executable, "-m", "giftcli"]
 SIFT = ["--descriptor", "sift", "--max-keypoints", "40", "-q"]
-LEARNED = ["--max-keypoints", "40", "-q"]  # gift, seeded random weights: slow enough to catch
+LEARNED = [
+    "--descriptor",
+    "gift",
+    "--max-keypoints",
+    "40",
+    "-q",
+]  # gift, seeded random weights: slow enough to catch
 INTERRUPTED = (
     "Error: interrupted; what was finished is kept (see above), "
     "and rerunning the same command resumes from there"
@@ -247,7 +253,18 @@ def test_ctrl_c_keeps_what_is_done_says_so_and_exits_130(weights_env, tmp_path):
     assert len(list_h5_names(out)) == 24
 
 
-@pytest.mark.parametrize("fault", [KeyboardInterrupt, RuntimeError], ids=["ctrl-c", "bug"])
+def ctrl_c_in_a_c_call(message: str) -> SystemError:
+    """What Ctrl-C inside a C extension's call (numpy reading a file) raises."""
+    error = SystemError("<built-in function fromfile> returned a result with an exception set")
+    error.__cause__ = KeyboardInterrupt(message)
+    return error
+
+
+@pytest.mark.parametrize(
+    "fault",
+    [KeyboardInterrupt, ctrl_c_in_a_c_call, RuntimeError],
+    ids=["ctrl-c", "ctrl-c-in-c-call", "bug"],
+)
 def test_an_unfinished_overwrite_keeps_the_old_outputs(tmp_path, monkeypatch, fault):
     root = images(tmp_path / "images", 5)
     out, db = tmp_path / "feats.h5", tmp_path / "db.db"
@@ -264,7 +281,7 @@ def test_an_unfinished_overwrite_keeps_the_old_outputs(tmp_path, monkeypatch, fa
     monkeypatch.setattr(SIFTDescriptor, "describe", faulty)
     args = ["extract", root, "-o", out, "--colmap-db", db, *SIFT, "--max-keypoints", "10"]
     result = gift(*args, "--overwrite")
-    if fault is KeyboardInterrupt:
+    if fault is not RuntimeError:
         assert error_line(result, 130) == INTERRUPTED
         assert f"{out}: left as it was (--overwrite did not finish); 2 new image(s)" in (
             result.stderr
@@ -494,7 +511,8 @@ def test_memory_guard_refuses_with_the_resize_max_that_fits(weights_env, tmp_pat
     write_image(root / "big.png", make_texture(480, 640, seed=1))
     write_image(root / "small.png", make_texture(120, 160, seed=2))
     out = tmp_path / "f.h5"
-    args = ["extract", root, "-o", out, "--resize-max", "0", "--max-memory", "0.4", "-q"]
+    args = ["extract", root, "-o", out, "--descriptor", "gift"]
+    args += ["--resize-max", "0", "--max-memory", "0.4", "-q"]
     result = gift(*args)
     assert error_line(result) == "Error: 1 image(s) failed: big.png"
     refused = [ln for ln in result.stderr.splitlines() if "big.png" in ln][0]

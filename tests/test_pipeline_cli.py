@@ -96,7 +96,7 @@ def test_pose_eval_extracts_and_matches_itself(posed_scene, random_weights_dir, 
 def test_extract_and_match_inside_a_colmap_database(posed_scene, random_weights_dir, tmp_path):
     images, db = posed_scene / "images", tmp_path / "db.db"
     gift("extract", images, "--colmap-db", db, "--weights", random_weights_dir,
-         "--max-keypoints", "200", "-q")  # fmt: skip
+         "--descriptor", "gift", "--max-keypoints", "200", "-q")  # fmt: skip
     assert has_only_colmap3_tables(db)  # a new database: schema 3
     result = gift("match", "--colmap-db", db, "-o", tmp_path / "m.h5", "--descriptor", "gift")
     assert "matched 10 pair(s)" in result.output

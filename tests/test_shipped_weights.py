@@ -23,8 +23,8 @@ from giftcli.io.images import read_image
 from giftcli.model.weights import read_manifest, weights_dir
 
 PAIR = Path(__file__).parent / "data" / "rot90"
-SHIPPED = ("gift", "gift-r", "vcnn")
-MIN_PRECISION = {"gift-r": 0.5, "gift": 0.25, "vcnn": 0.03}
+SHIPPED = ("gift", "gift-dw", "gift-r", "vcnn")
+MIN_PRECISION = {"gift-dw": 0.48, "gift-r": 0.5, "gift": 0.25, "vcnn": 0.03}
 """Each model must reach this precision and ten times the measured chance level (about
 half of what each shipped model measures; the values are in docs/model.md)."""
 

@@ -10,7 +10,7 @@ import click
 if TYPE_CHECKING:
     from ..cluster.engine import ClusterSpec
 
-from ..features.presets import PRESETS
+from ..features.presets import DEFAULT_PRESET, PRESETS, ExtractSettings
 from .options import (
     cluster_option,
     colmap_schema_option,
@@ -47,12 +47,14 @@ SETTINGS = ("descriptor", "detector", "max_keypoints", "grid_step", "resize_max"
 @click.option(
     "--preset",
     type=click.Choice(sorted(PRESETS)),
-    default="gift-dog-4k",
+    default=DEFAULT_PRESET,
     show_default=True,
     help="named settings; the options below, when given, change them",
 )
 @detector_option
-@click.option("--descriptor", type=descriptor_choice, default="gift", show_default=True)
+@click.option(
+    "--descriptor", type=descriptor_choice, default=ExtractSettings().descriptor, show_default=True
+)
 @click.option(
     "--max-keypoints",
     type=click.IntRange(min=1),

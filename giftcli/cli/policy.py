@@ -31,6 +31,12 @@ ENVIRONMENT_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, err
 allowed), not about gift: shown as one-line failures."""
 
 
+INTERRUPTED = (
+    "interrupted; what was finished is kept (see above), "
+    "and rerunning the same command resumes from there"
+)
+
+
 class Interrupted(click.ClickException):
     """Ctrl-C: exit status 130, the shell's convention for SIGINT."""
 
@@ -54,10 +60,13 @@ class GiftGroup(click.Group):
             where = f"{e.filename}: " if e.filename else ""
             raise click.ClickException(f"{where}{e.strerror}") from e
         except KeyboardInterrupt:
-            raise Interrupted(
-                "interrupted; what was finished is kept (see above), "
-                "and rerunning the same command resumes from there"
-            ) from None
+            raise Interrupted(INTERRUPTED) from None
+        except SystemError as e:
+            # Ctrl-C that lands inside a C extension's call (e.g. numpy reading a file)
+            # comes out as "returned a result with an exception set", chained to it.
+            if not isinstance(e.__cause__ or e.__context__, KeyboardInterrupt):
+                raise
+            raise Interrupted(INTERRUPTED) from None
 
 
 class _OneLineFormatter(logging.Formatter):

@@ -54,7 +54,7 @@ from .policy import logger, setup_logging, usage_error
 @click.option(
     "--descriptor",
     type=descriptor_choice,
-    help="descriptor to extract with (default: gift); with --features, the one they must have",
+    help="descriptor to extract with (default: gift-dw); with --features, the one they must have",
 )
 @click.option("--max-keypoints", type=click.IntRange(min=1), default=4096, show_default=True)
 @click.option(

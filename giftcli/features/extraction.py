@@ -26,7 +26,7 @@ from ..runtime.progress import progress_bar
 from ..types import Descriptor, Detector, Features, FeatureSink
 from .descriptors import load_descriptor
 from .detectors import GridDetector, make_detector
-from .presets import PRESETS, ExtractSettings
+from .presets import DEFAULT_PRESET, PRESETS, ExtractSettings
 
 if TYPE_CHECKING:
     from ..cluster.engine import ClusterSpec
@@ -199,7 +199,7 @@ def extract_features(
 def extract(
     image_dir: Path,
     output: Path | None = None,
-    settings: ExtractSettings | str = "gift-dog-4k",
+    settings: ExtractSettings | str = DEFAULT_PRESET,
     *,
     colmap_db: Path | None = None,
     colmap_schema: int | None = None,

@@ -14,12 +14,15 @@ class ExtractSettings:
     always stored in original-image pixels.
     """
 
-    descriptor: str = "gift"
+    descriptor: str = "gift-dw"
     detector: str = "dog"
     max_keypoints: int = 4096
     grid_step: int = 8
     resize_max: int = 640
 
+
+DEFAULT_PRESET = "gift-dw-dog-4k"
+"""``gift extract``'s settings when none are given: ``gift-dw`` on 4096 DoG keypoints."""
 
 PRESETS: dict[str, ExtractSettings] = {
     "gift-dog-4k": ExtractSettings("gift"),
@@ -32,4 +35,4 @@ PRESETS: dict[str, ExtractSettings] = {
     "gift-grid-8": ExtractSettings("gift", detector="grid", grid_step=8),
 }
 """The common settings by name: ``<descriptor>-<detector>-<keypoints or grid step>``, at
-the default ``resize_max`` of 640 px (``gift-dog-4k`` is ``gift extract``'s default)."""
+the default ``resize_max`` of 640 px (:data:`DEFAULT_PRESET` is ``gift extract``'s)."""

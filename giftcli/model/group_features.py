@@ -16,6 +16,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..runtime.thread_jobs import map_jobs
 from .group_sampling import GroupGrid, GroupWarps, warp_group
 from .networks import VanillaCNN, normalize_image
 
@@ -46,8 +47,9 @@ def group_features_from_warps(
     """Run the CNN over prepared warps and sample it at their keypoints (differentiable).
 
     Warps that share an output size (at each scale, the +-90, the +-45 and the 0
-    degree warps) go through the CNN as one batch; ``batched=False`` runs the
-    reference way, one batch-1 pass per group element (same result). ``dtype`` is
+    degree warps) go through the CNN as one batch, the batches side by side in
+    threads on the CPU (:mod:`giftcli.runtime.thread_jobs`); ``batched=False`` runs
+    the reference way, one batch-1 pass per group element (same result). ``dtype`` is
     the precision the CNN computes in; the features are float32 either way.
 
     Returns:
@@ -61,11 +63,16 @@ def group_features_from_warps(
     groups: dict[tuple[int, int], list[int]] = defaultdict(list)
     for k, img in enumerate(warps.images):
         groups[img.shape[:2] if batched else (k, k)].append(k)
-    per_element: list[torch.Tensor | None] = [None] * grid.size
-    for members in groups.values():
+
+    def run(members: list[int]) -> torch.Tensor:
         fmap = _run_cnn(cnn, [warps.images[k] for k in members], device, dtype)
         pts = torch.from_numpy(np.stack([warps.points[k] for k in members])).float().to(device)
-        for k, f in zip(members, sample_feature_map(fmap, pts, cnn.stride), strict=True):
+        return sample_feature_map(fmap, pts, cnn.stride)
+
+    per_element: list[torch.Tensor | None] = [None] * grid.size
+    batches = list(groups.values())
+    for members, feats in zip(batches, map_jobs(run, batches, device), strict=True):
+        for k, f in zip(members, feats, strict=True):
             per_element[k] = f
     feats = torch.stack(per_element, dim=2)  # (N, C, G), scale-major
     return feats.reshape(n, channels, grid.num_scales, grid.num_rotations)

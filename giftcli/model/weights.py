@@ -33,7 +33,11 @@ ARCHITECTURES: dict[str, ModelSettings] = {
     "gift-r": ModelSettings("gift", (16, 32, 32, 32), (1,), GIFT_R_GRID),
     "vcnn": ModelSettings("vcnn", (32, 64, 128, 128), (0, 1, 2)),
     "gift-dw": ModelSettings(
-        "gift", (16, 32, 32, 32), (1,), GIFT_GRID, window=GroupWindow("detector", interpolate=True)
+        "gift",
+        (16, 32, 32, 32),
+        (1,),
+        GIFT_GRID,
+        window=GroupWindow("detector", reference_size=2.0, interpolate=True),
     ),
 }
 """The architecture of each learned descriptor name."""

@@ -1,0 +1,47 @@
+"""Independent CPU torch jobs side by side in threads, one intra-op thread each.
+
+The describe step is many small, independent passes (one CNN batch per warp size,
+one group-CNN pass per keypoint chunk). PyTorch's intra-op threads split each pass
+across the cores, which pays for the large convolutions but not for the many small
+ops around them (normalisation, activations, sampling); running whole passes in
+parallel threads keeps every core busy instead. Torch releases the GIL inside its
+ops, so plain Python threads do run in parallel.
+
+Results are the same as a sequential run: each job is the same computation, and
+jobs never share outputs. On CUDA (asynchronous already) or with one thread, the
+jobs run in the calling thread.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import TypeVar
+
+import torch
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+def map_jobs(fn: Callable[[T], R], items: Sequence[T], device: torch.device) -> list[R]:
+    """``[fn(x) for x in items]``, the jobs spread over ``torch.get_num_threads()`` threads.
+
+    The caller's grad mode holds in every job, and PyTorch's thread count is restored
+    afterwards.
+    """
+    threads = torch.get_num_threads()
+    if device.type != "cpu" or threads < 2 or len(items) < 2:
+        return [fn(x) for x in items]
+    grad = torch.is_grad_enabled()
+
+    def job(x: T) -> R:
+        with torch.set_grad_enabled(grad):
+            return fn(x)
+
+    torch.set_num_threads(1)
+    try:
+        with ThreadPoolExecutor(min(threads, len(items))) as pool:
+            return list(pool.map(job, items))
+    finally:
+        torch.set_num_threads(threads)

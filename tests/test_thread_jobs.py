@@ -1,0 +1,65 @@
+"""Jobs side by side in threads give the sequential results, in order, with the caller's
+grad mode, and leave PyTorch's thread count as it was."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from giftcli.features.detectors import DoGDetector
+from giftcli.model.descriptor_models import build_model
+from giftcli.model.weights import ARCHITECTURES
+from giftcli.runtime.thread_jobs import map_jobs
+
+CPU = torch.device("cpu")
+
+
+@pytest.fixture
+def two_threads():
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_results_come_back_in_order_and_the_thread_count_is_restored(two_threads) -> None:
+    seen = []
+
+    def job(x: int) -> int:
+        seen.append(torch.get_num_threads())
+        return x * x
+
+    assert map_jobs(job, list(range(9)), CPU) == [x * x for x in range(9)]
+    assert seen == [1] * 9  # one intra-op thread per job
+    assert torch.get_num_threads() == 2
+
+
+def test_the_callers_grad_mode_holds_in_the_jobs(two_threads) -> None:
+    w = torch.ones(3, requires_grad=True)
+    with torch.no_grad():
+        assert not any(y.requires_grad for y in map_jobs(lambda x: w * x, [1, 2, 3], CPU))
+    assert all(y.requires_grad for y in map_jobs(lambda x: w * x, [1, 2, 3], CPU))
+
+
+def test_an_error_in_a_job_reaches_the_caller(two_threads) -> None:
+    def job(x: int) -> int:
+        if x == 2:
+            raise ValueError("bad item 2")
+        return x
+
+    with pytest.raises(ValueError, match="bad item 2"):
+        map_jobs(job, [1, 2, 3], CPU)
+    assert torch.get_num_threads() == 2
+
+
+@pytest.mark.parametrize("name", ["gift", "gift-dw"])
+def test_descriptors_match_a_one_thread_run(name, texture, two_threads) -> None:
+    torch.manual_seed(0)
+    model = build_model(ARCHITECTURES[name]).eval()
+    kps = DoGDetector(max_keypoints=300).detect(texture)
+    parallel = model.describe(texture, kps.xy, kps.sizes, kps.angles)
+    torch.set_num_threads(1)
+    sequential = model.describe(texture, kps.xy, kps.sizes, kps.angles)
+    assert parallel.shape == (len(kps.xy), model.dim) and len(kps.xy) > 100
+    np.testing.assert_allclose(parallel, sequential, atol=1e-5)
