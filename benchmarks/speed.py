@@ -5,10 +5,12 @@ Run by ``make bench`` (``python benchmarks/speed.py``). In one run, medians over
 keypoints) in fp32 and bf16, the same network run the authors' way (25 batch-1 passes
 of plain PyTorch modules: ``nn.InstanceNorm2d``, default NCHW layout), the group CNN,
 the whole describe step of gift (fp32, bf16) and of gift-dw (detector windows: 8 scales
-x 8 rotations), OpenCV SIFT, and the machine's float32 matmul rate. The CNN's FLOPs are
-counted from its layer shapes. Weights are seeded random ones: speed does not depend on
-them. Then the folder throughput: whole ``gift extract`` processes (start-up included)
-over ``--folder-images`` 480x360 photos from data/ for gift fp32, gift bf16 and sift.
+x 8 rotations; fp32, bf16), each fp32 one also with its passes in order instead of side
+by side in threads (giftcli/runtime/thread_jobs.py), OpenCV SIFT, and the machine's
+float32 matmul rate. The CNN's FLOPs are counted from its layer shapes. Weights are
+seeded random ones: speed does not depend on them. Then the folder throughput: whole
+``gift extract`` processes (start-up included) over ``--folder-images`` 480x360 photos
+from data/ for gift fp32, gift bf16 and sift.
 
 Timings are wall-clock on a possibly shared machine: the load average is printed with
 them. docs/performance.md records a run.
@@ -45,6 +47,7 @@ from giftcli.model.group_sampling import GIFT_GRID, GroupWarps, warp_group
 from giftcli.model.networks import InstanceNorm, VanillaCNN, l2_normalize, normalize_image
 from giftcli.model.precision import cpu_has_native_bf16
 from giftcli.model.weights import ARCHITECTURES
+from giftcli.runtime.thread_jobs import in_order
 
 ROOT = Path(__file__).resolve().parents[1]
 IMAGE = ROOT / "benchmarks" / "demo_scene" / "images" / "view00.jpg"
@@ -55,6 +58,12 @@ GOAL = 0.75
 """The CNN stage should reach this fraction of the float32 matmul rate."""
 CPU = torch.device("cpu")
 ENV_KEYS = ("OMP_WAIT_POLICY", "THP_MEM_ALLOC_ENABLE", "OMP_NUM_THREADS")
+
+
+def in_order_timed(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
+    """:func:`timed` with describe's passes one after the other (no thread jobs)."""
+    with in_order():
+        return timed(fn, repeats)
 
 
 def timed(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
@@ -209,6 +218,15 @@ def main() -> None:
             ),
             "gift describe, total, bf16": timed(
                 lambda: model.describe(image, keypoints, dtype=bf16), args.repeats
+            ),
+            "gift describe, fp32, passes in order": in_order_timed(
+                lambda: model.describe(image, keypoints), args.repeats
+            ),
+            "gift-dw describe (8x8 group), fp32": timed(
+                lambda: windowed.describe(image, dog.xy, dog.sizes, dog.angles), args.repeats
+            ),
+            "gift-dw describe, fp32, passes in order": in_order_timed(
+                lambda: windowed.describe(image, dog.xy, dog.sizes, dog.angles), args.repeats
             ),
             "gift-dw describe (8x8 group), bf16": timed(
                 lambda: windowed.describe(image, dog.xy, dog.sizes, dog.angles, dtype=bf16),

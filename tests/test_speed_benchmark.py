@@ -21,6 +21,13 @@ def test_speed_benchmark_reports_every_stage():
         check=True,
     )
     rows = ("warps (25", "CNN, gift", "naive reference", "group CNN", "OpenCV SIFT", "matmul")
-    for row in (*rows, "CNN, gift, bf16", "gift-dw describe", "bf16 describe:", "CPU: "):
+    for row in (
+        *rows,
+        "CNN, gift, bf16",
+        "gift-dw describe",
+        "passes in order",
+        "bf16 describe:",
+        "CPU: ",
+    ):
         assert row in result.stdout
     assert "CNN stage: 87.3 GFLOP per image" in result.stdout

@@ -10,7 +10,7 @@ import torch
 from giftcli.features.detectors import DoGDetector
 from giftcli.model.descriptor_models import build_model
 from giftcli.model.weights import ARCHITECTURES
-from giftcli.runtime.thread_jobs import map_jobs
+from giftcli.runtime.thread_jobs import in_order, map_jobs
 
 CPU = torch.device("cpu")
 
@@ -63,3 +63,11 @@ def test_descriptors_match_a_one_thread_run(name, texture, two_threads) -> None:
     sequential = model.describe(texture, kps.xy, kps.sizes, kps.angles)
     assert parallel.shape == (len(kps.xy), model.dim) and len(kps.xy) > 100
     np.testing.assert_allclose(parallel, sequential, atol=1e-5)
+
+
+def test_in_order_runs_the_jobs_in_the_calling_thread(two_threads) -> None:
+    import threading
+
+    with in_order():
+        ran_in = map_jobs(lambda _: threading.get_ident(), [1, 2, 3], CPU)
+    assert ran_in == [threading.get_ident()] * 3

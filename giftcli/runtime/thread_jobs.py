@@ -8,13 +8,15 @@ parallel threads keeps every core busy instead. Torch releases the GIL inside it
 ops, so plain Python threads do run in parallel.
 
 Results are the same as a sequential run: each job is the same computation, and
-jobs never share outputs. On CUDA (asynchronous already) or with one thread, the
-jobs run in the calling thread.
+jobs never share outputs. On CUDA (asynchronous already), with one thread or inside
+:func:`in_order`, the jobs run in the calling thread.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import contextlib
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
 
@@ -22,6 +24,20 @@ import torch
 
 T = TypeVar("T")
 R = TypeVar("R")
+
+_state = threading.local()
+
+
+@contextlib.contextmanager
+def in_order() -> Iterator[None]:
+    """Within this block (in this thread), :func:`map_jobs` runs its jobs one after the
+    other in the calling thread: the reference for the speed benchmark."""
+    before = getattr(_state, "in_order", False)
+    _state.in_order = True
+    try:
+        yield
+    finally:
+        _state.in_order = before
 
 
 def map_jobs(fn: Callable[[T], R], items: Sequence[T], device: torch.device) -> list[R]:
@@ -31,7 +47,7 @@ def map_jobs(fn: Callable[[T], R], items: Sequence[T], device: torch.device) -> 
     afterwards.
     """
     threads = torch.get_num_threads()
-    if device.type != "cpu" or threads < 2 or len(items) < 2:
+    if device.type != "cpu" or threads < 2 or len(items) < 2 or getattr(_state, "in_order", False):
         return [fn(x) for x in items]
     grad = torch.is_grad_enabled()
 
