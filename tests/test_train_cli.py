@@ -157,3 +157,23 @@ def test_resume_refuses_other_settings_or_images(train_images, tmp_path) -> None
         assert "cannot resume" in result.output and expected in result.output
     assert {p.name: p.read_bytes() for p in run.iterdir()} == before
     _train([*common, *steps, "--resume"])  # the same command still resumes
+
+
+def test_resume_takes_another_precision_and_settings_added_since(train_images, tmp_path) -> None:
+    run = tmp_path / "run"
+    common = [str(train_images), "-o", str(tmp_path / "w.pt"), "--run-dir", str(run)]
+    steps = ["--stage1-steps", "2", "--stage2-steps", "0", "--precision", "fp32"]
+    _train([*common, *steps])
+    # A run folder from before the half-octave settings existed: no such keys.
+    config = json.loads((run / "config.json").read_text())
+    del config["window_scale_step"], config["window_depth"]
+    (run / "config.json").write_text(json.dumps(config, indent=2))
+    result = CliRunner().invoke(cli, ["train", *common, *steps, "--resume", *TINY])
+    assert result.exit_code == 0, result.output
+    # A compute setting may change (bf16 started where the CPU has bf16 units), said so.
+    bf16 = [*steps[:-1], "bf16"]
+    result = CliRunner().invoke(cli, ["train", *common, *bf16, "--resume", *TINY])
+    assert result.exit_code == 0, result.output
+    assert "resumed with precision bf16 (started with fp32)" in result.output
+    assert "not be bit-identical" in result.output
+    assert json.loads((run / "config.json").read_text())["precision"] == "bf16"

@@ -6,11 +6,19 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 from pathlib import Path
 
 from ..runtime.atomic import atomic_write_text
 from ..runtime.errors import GiftError
 from ..runtime.settings_diff import changed_settings
+
+logger = logging.getLogger("giftcli")
+
+COMPUTE_SETTINGS = ("precision",)
+"""Settings that change how a run computes, not what it trains: a resumed run may
+change them (e.g. bf16 started on a CPU with bf16 units, continued in fp32 on one
+without), at the price of bit-identity with an uninterrupted run."""
 
 
 class RunMismatchError(GiftError, ValueError):
@@ -47,7 +55,15 @@ class RunFolder:
                     continue
                 if name == "config.json":
                     changed = changed_settings(json.loads(path.read_text()), json.loads(text))
-                    if not changed:  # only settings added since, at their neutral None
+                    for key, old, new in changed:
+                        if key in COMPUTE_SETTINGS:
+                            logger.warning(
+                                "%s: resumed with %s %s (started with %s): the weights will "
+                                "not be bit-identical to an uninterrupted run",
+                                self.path, key, new, old,
+                            )  # fmt: skip
+                    changed = [c for c in changed if c[0] not in COMPUTE_SETTINGS]
+                    if not changed:  # compute settings, or settings added since at None
                         continue
                     what = ", ".join(f"{k}: {old} -> {new}" for k, old, new in changed[:3])
                 else:
