@@ -56,7 +56,7 @@ def pair():
     return images, [detector.detect(im) for im in images]
 
 
-@pytest.mark.parametrize("name", ["gift", "gift-r", "vcnn"])
+@pytest.mark.parametrize("name", ["gift-dw", "gift", "gift-r", "vcnn"])
 def test_bf16_descriptors_agree_with_fp32(name, pair):
     images, keypoints = pair
     described = {
