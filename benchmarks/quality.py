@@ -2,8 +2,8 @@
 
 Builds the four synthetic splits (illum, view, es, and er over the full circle) from the images in
 benchmarks/validation_images.txt (cached under results/validation/), runs PCK with DoG
-keypoints (1024 per image) shared by every descriptor (default: gift, gift-r, vcnn, sift;
-add gift-dw with ``--descriptors`` and a ``--weights`` folder that has it), prints the
+keypoints (1024 per image) shared by every descriptor (default: gift-dw, gift, gift-r,
+vcnn, sift; ``--descriptors`` and ``--weights`` for others), prints the
 markdown table and writes results/quality.{md,json}; then the two posed scenes ``zoom``
 and ``rolled`` (benchmarks/posed_scenes.py) through ``gift pose-eval``'s code
 (consecutive pairs, same DoG keypoints for every descriptor; results/scenes/); then the
