@@ -81,7 +81,10 @@ train: install data
 		-o runs/gift/stage1-only.pt --run-dir runs/gift
 	$(TRAIN) --model gift --stage2-steps 1600 --val-every 400 --mining random --motion wide-half \
 		--stage1-from runs/gift/stage1-extractor.pt -o weights/gift.pt --run-dir runs/gift-w
-	$(TRAIN) --model gift-r --stage2-steps 400 --val-every 200 --mining random --motion authors \
-		--stage1-from runs/gift/stage1-extractor.pt -o weights/gift-r.pt --run-dir runs/gift-r2
+	$(TRAIN) --model gift-dw --stage2-steps 800 --val-every 200 --mining random --motion wide-half \
+		--window-reference-size 2.0 \
+		--stage1-from runs/gift/stage1-extractor.pt -o weights/gift-dw.pt --run-dir runs/gift-dw
+	$(TRAIN) --model gift-r --stage2-steps 800 --val-every 200 --mining random --motion wide-full \
+		--stage1-from runs/gift/stage1-extractor.pt -o weights/gift-r.pt --run-dir runs/gift-r-wide
 	$(TRAIN) --model vcnn --stage2-steps 1600 --val-every 1100 --mining random --motion wide-half \
 		-o weights/vcnn.pt --run-dir runs/vcnn-w
