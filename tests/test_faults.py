@@ -36,13 +36,8 @@ from giftcli.runtime.output_lock import OutputBusyError, OutputLock
 
 GIFT = [sys.executable, "-m", "giftcli"]
 SIFT = ["--descriptor", "sift", "--max-keypoints", "40", "-q"]
-LEARNED = [
-    "--descriptor",
-    "gift",
-    "--max-keypoints",
-    "40",
-    "-q",
-]  # gift, seeded random weights: slow enough to catch
+# gift, seeded random weights: slow enough to catch
+LEARNED = ["--descriptor", "gift", "--max-keypoints", "40", "-q"]
 INTERRUPTED = (
     "Error: interrupted; what was finished is kept (see above), "
     "and rerunning the same command resumes from there"

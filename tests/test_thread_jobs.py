@@ -10,7 +10,7 @@ import torch
 from giftcli.features.detectors import DoGDetector
 from giftcli.model.descriptor_models import build_model
 from giftcli.model.weights import ARCHITECTURES
-from giftcli.runtime.thread_jobs import in_order, map_jobs
+from giftcli.runtime.thread_jobs import in_order, job_slots, map_jobs
 
 CPU = torch.device("cpu")
 
@@ -70,4 +70,6 @@ def test_in_order_runs_the_jobs_in_the_calling_thread(two_threads) -> None:
 
     with in_order():
         ran_in = map_jobs(lambda _: threading.get_ident(), [1, 2, 3], CPU)
+        assert job_slots(CPU) == 1
     assert ran_in == [threading.get_ident()] * 3
+    assert job_slots(CPU) == 2 and job_slots(torch.device("cuda")) == 1

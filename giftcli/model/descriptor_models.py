@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..runtime.thread_jobs import map_jobs
+from ..runtime.thread_jobs import job_slots, map_jobs
 from .group_features import compute_group_features, sample_feature_map
 from .group_sampling import GroupGrid
 from .group_windows import GroupWindow, select_windows, usable_depth, window_starts
@@ -16,7 +16,7 @@ from .networks import BilinearGroupEmbedder, VanillaCNN, l2_normalize, normalize
 
 KEYPOINT_CHUNK = 4096
 """Keypoints embedded per group-CNN pass at most: bounds memory for dense keypoint sets
-(fewer when that gives each CPU thread a chunk, :mod:`giftcli.runtime.thread_jobs`)."""
+(fewer when that gives each job slot a chunk, :func:`giftcli.runtime.thread_jobs.job_slots`)."""
 
 
 @dataclass(frozen=True)
@@ -132,8 +132,8 @@ class GIFTModel(nn.Module):
         ``detector`` group windows; ``dtype`` is the compute precision.
         """
         gfeats = self.window_features(image, keypoints, sizes, angles, batched, dtype)
-        chunk = min(KEYPOINT_CHUNK, max(1, -(-len(gfeats) // torch.get_num_threads())))
         device = gfeats.device
+        chunk = min(KEYPOINT_CHUNK, max(1, -(-len(gfeats) // job_slots(device))))
         chunks = map_jobs(lambda c: self.embedder(c.to(dtype)), gfeats.split(chunk), device)
         out = torch.cat(chunks) if chunks else gfeats.new_zeros(0, self.dim)
         return out.cpu().numpy().astype(np.float32)

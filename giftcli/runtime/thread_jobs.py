@@ -40,14 +40,21 @@ def in_order() -> Iterator[None]:
         _state.in_order = before
 
 
+def job_slots(device: torch.device) -> int:
+    """How many jobs :func:`map_jobs` runs at once on ``device`` (1: in the calling thread)."""
+    if device.type != "cpu" or getattr(_state, "in_order", False):
+        return 1
+    return torch.get_num_threads()
+
+
 def map_jobs(fn: Callable[[T], R], items: Sequence[T], device: torch.device) -> list[R]:
-    """``[fn(x) for x in items]``, the jobs spread over ``torch.get_num_threads()`` threads.
+    """``[fn(x) for x in items]``, the jobs spread over :func:`job_slots` threads.
 
     The caller's grad mode holds in every job, and PyTorch's thread count is restored
     afterwards.
     """
-    threads = torch.get_num_threads()
-    if device.type != "cpu" or threads < 2 or len(items) < 2 or getattr(_state, "in_order", False):
+    threads = job_slots(device)
+    if threads < 2 or len(items) < 2:
         return [fn(x) for x in items]
     grad = torch.is_grad_enabled()
 

@@ -75,11 +75,8 @@ class TrainConfig:
     def model_settings(self) -> ModelSettings:
         """The architecture of ``model`` with this run's window settings."""
         settings = ARCHITECTURES[self.model]
-        changes = {
-            "reference_size": self.window_reference_size,
-            "depth": self.window_depth,
-        }
-        changes = {k: v for k, v in changes.items() if v is not None}
+        asked = {"reference_size": self.window_reference_size, "depth": self.window_depth}
+        changes = {k: v for k, v in asked.items() if v is not None}
         if not changes and self.window_scale_step is None:
             return settings
         if settings.window.mode != "detector":
