@@ -27,7 +27,7 @@ colmap:
 		|| echo "make: could not install colmap; the tests that run it will be skipped"; }
 
 test: install colmap lint
-	$(BIN)/python -m pytest -q -rs
+	$(BIN)/python -m pytest -q -rs --durations=10
 
 test-slow: install
 	$(BIN)/python -m pytest -q -m slow
