@@ -53,6 +53,18 @@ def test_rotation_window_is_centred_on_minus_the_angle():
     assert not cyclic.any()
 
 
+def test_scale_window_keeps_the_fixed_rotations():
+    """``scale``: the pyramid deepens and the scale start moves; rotations stay -90..90."""
+    window = GroupWindow("scale", depth=8, reference_size=3.0)
+    grid = window.sample_grid(GIFT_GRID)
+    assert grid.num_scales == 8 and grid.rotations_deg == GIFT_GRID.rotations_deg
+    assert not window.follows_orientation(GIFT_GRID) and DETECTOR.follows_orientation(GIFT_GRID)
+    sizes, angles = np.array([3.0, 12.0, 96.0]), np.array([90.0, 180.0, 270.0])
+    scale_start, rot_start = window_starts(window, GIFT_GRID, 8, sizes, angles, 3)
+    assert scale_start.tolist() == [0, 2, 3] and not rot_start.any()
+    assert GroupWindow.from_dict(window.to_dict()) == window
+
+
 def test_select_windows_gathers_the_right_elements():
     n, c, s, r = 3, 2, 8, 8
     feats = torch.arange(n * c * s * r, dtype=torch.float32).reshape(n, c, s, r)

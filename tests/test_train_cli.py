@@ -36,8 +36,13 @@ def _train(args: list[str]) -> None:
     assert result.exit_code == 0, result.output
 
 
-@pytest.mark.parametrize("model", ["gift", "gift-dw", "vcnn"])
-def test_train_writes_loadable_weights_and_provenance(train_images, tmp_path, model) -> None:
+@pytest.mark.parametrize(
+    ("model", "window"),
+    [("gift", None), ("gift-dw", "detector"), ("gift-dw", "scale"), ("vcnn", None)],
+)
+def test_train_writes_loadable_weights_and_provenance(
+    train_images, tmp_path, model, window
+) -> None:
     (tmp_path / "exclude.txt").write_text("# held out for validation\n\nheld_out.png\n")
     out = tmp_path / "w" / f"{model}.pt"
     _train(
@@ -57,7 +62,7 @@ def test_train_writes_loadable_weights_and_provenance(train_images, tmp_path, mo
             str(tmp_path / "exclude.txt"),
             "--motion",
             "wide-half",
-            *(WINDOW_ARGS if model == "gift-dw" else []),
+            *([*WINDOW_ARGS, "--window", window] if window else []),
         ]
     )
     loaded, sha = load_model(model, "cpu", out.parent)
@@ -71,6 +76,8 @@ def test_train_writes_loadable_weights_and_provenance(train_images, tmp_path, mo
     if model == "gift-dw":  # the run's window settings reach the manifest and the config
         assert manifest[model]["settings"]["window"]["reference_size"] == 2.5
         assert loaded.settings.window.reference_size == 2.5
+        assert loaded.settings.window.mode == window
+        assert config["window_mode"] == window
         assert config["sample"]["window_sizes"] == [2.0, 20.0]
     log = (tmp_path / "run" / "log.csv").read_text().splitlines()
     assert len(log) == 1 + 4  # header + 2 + 2 steps (vcnn: 4 steps of one stage)

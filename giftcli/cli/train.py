@@ -105,6 +105,15 @@ from .policy import fail, logger, setup_logging
     help="gift-dw: detector error of the simulated detections, std in octaves and degrees",
 )
 @click.option(
+    "--window",
+    "window_mode",
+    type=click.Choice(["scale", "detector"]),
+    default=None,
+    help="gift-dw: the windows that follow the detections: scale and rotation (detector), "
+    "or scale only, rotations fixed at -90..90 deg (scale) [default: the architecture's, "
+    "detector]",
+)
+@click.option(
     "--window-reference-size",
     type=click.FloatRange(min=0.0, min_open=True),
     default=None,
@@ -157,6 +166,7 @@ def train(
     seed: int,
     resume: bool,
     window_noise: tuple[float, float],
+    window_mode: str | None,
     window_reference_size: float | None,
     window_scale_step: float | None,
     window_depth: int | None,
@@ -196,6 +206,7 @@ def train(
         val_every=val_every,
         checkpoint_every=checkpoint_every,
         mining=mining,
+        window_mode=window_mode,
         window_reference_size=window_reference_size,
         window_scale_step=window_scale_step,
         window_depth=window_depth,

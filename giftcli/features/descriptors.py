@@ -47,9 +47,12 @@ class LearnedDescriptor:
         self.sha256 = sha256
         self.dim = model.dim
         self.precision = precision
-        self.uses_orientation = model.settings.window.mode == "detector"
-        """Whether the descriptor depends on the keypoints' detected orientation (and
-        scale); the others give one descriptor per position."""
+        settings = model.settings
+        self.uses_orientation = settings.kind == "gift" and settings.window.follows_orientation(
+            settings.grid
+        )
+        """Whether the descriptor depends on the keypoints' detected orientation; the
+        others give one descriptor per position."""
 
     @property
     def device(self) -> torch.device:

@@ -93,11 +93,11 @@ class GIFTModel(nn.Module):
         device = next(self.parameters()).device
         window = self.settings.window
         grid = window.sample_grid(self.grid)
-        if window.mode == "detector":
+        if window.mode != "fixed":
             height, width = image.shape[:2]
             depth = usable_depth(width, height, grid, self.extractor.stride)
             grid = GroupGrid(
-                max(depth, window.span(self.grid)), grid.scale_step, grid.rotations_deg, True
+                max(depth, window.span(self.grid)), grid.scale_step, grid.rotations_deg, grid.cyclic
             )
         with torch.no_grad():
             gfeats = compute_group_features(

@@ -22,6 +22,9 @@ With ``interpolate`` the start is not rounded: the window's features are interpo
 linearly between the neighbouring whole-step windows, so that a descriptor changes
 smoothly with the measured scale and angle instead of jumping between 45-degree bins.
 
+The ``scale`` window moves the scale window only: the rotations stay the fixed
+window's (-90 .. 90 deg for ``gift``, sampled as such), for cameras that stay upright.
+
 A keypoint without a measured scale or orientation (the grid detector, user points:
 ``None``, a size <= 0 or an angle < 0) gets the fixed window's start: level 0, centre
 0 deg. A cyclic embedder (``gift-r``) is invariant to rotation shifts, so only its
@@ -37,7 +40,8 @@ import torch
 
 from .group_sampling import GroupGrid, group_affine
 
-WINDOWS = ("fixed", "detector")
+WINDOWS = ("fixed", "scale", "detector")
+"""Group windows: the paper's, scale placed by the detector, scale and rotation placed."""
 
 
 @dataclass(frozen=True)
@@ -69,6 +73,11 @@ class GroupWindow:
             d["scale_substeps"] = self.scale_substeps
         return d
 
+    def follows_orientation(self, embed: GroupGrid) -> bool:
+        """Whether the rotation window moves with the detector's orientation (a cyclic
+        embedder is invariant to rotation shifts: its window never moves)."""
+        return self.mode == "detector" and not embed.cyclic
+
     def span(self, embed: GroupGrid) -> int:
         """Sampled levels one window covers, first to last."""
         return (embed.num_scales - 1) * self.scale_substeps + 1
@@ -91,13 +100,13 @@ class GroupWindow:
             return embed
         if self.depth < embed.num_scales:
             raise ValueError(f"window depth {self.depth} < the embedder's {embed.num_scales}")
-        rotations = embed.rotations_deg
-        if not embed.cyclic:
+        rotations, cyclic = embed.rotations_deg, embed.cyclic
+        if self.follows_orientation(embed):
             step = rotation_step(embed)
             count = round(360.0 / step)
-            rotations = tuple(-180.0 + step * j for j in range(count))
+            rotations, cyclic = tuple(-180.0 + step * j for j in range(count)), True
         k = self.scale_substeps
-        return GroupGrid((self.depth - 1) * k + 1, embed.scale_step ** (1 / k), rotations, True)
+        return GroupGrid((self.depth - 1) * k + 1, embed.scale_step ** (1 / k), rotations, cyclic)
 
 
 def rotation_step(grid: GroupGrid) -> float:
@@ -143,7 +152,7 @@ def window_starts(
         levels = snap(octaves / np.log2(1.0 / embed.scale_step) * window.scale_substeps)
         last = depth - window.span(embed)
         scale_start = np.where(measured, np.clip(levels, 0, last), 0.0)
-    if not embed.cyclic:
+    if window.follows_orientation(embed):
         step = rotation_step(embed)
         sampled = window.sample_grid(embed)
         zero = sampled.rotations_deg.index(0.0)

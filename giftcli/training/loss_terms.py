@@ -107,7 +107,7 @@ def stage2_terms(
     """Descriptor triplet terms; ``detector`` windows are placed by simulated detections."""
     n = len(sample.points0)
     sizes0 = angles0 = sizes1 = angles1 = None
-    if model.settings.window.mode == "detector":
+    if model.settings.window.mode != "fixed":
         det = simulate_detections(sample, config, side_rng)
         sizes0, angles0, sizes1, angles1 = det.sizes0, det.angles0, det.sizes1, det.angles1
     points1 = np.concatenate([sample.points1, sample.grid1])

@@ -62,6 +62,9 @@ class TrainConfig:
     val_pairs_per_split: int = 8
     val_keypoints: int = 512
     checkpoint_every: int = 25
+    window_mode: str | None = None
+    """``gift-dw``: ``detector`` (scale and rotation windows follow the detections) or
+    ``scale`` (the scale window only); None keeps the architecture's."""
     window_reference_size: float | None = None
     """Detector windows: the keypoint diameter (px) whose window starts at full
     resolution; None keeps the architecture's."""
@@ -75,11 +78,15 @@ class TrainConfig:
     def model_settings(self) -> ModelSettings:
         """The architecture of ``model`` with this run's window settings."""
         settings = ARCHITECTURES[self.model]
-        asked = {"reference_size": self.window_reference_size, "depth": self.window_depth}
+        asked = {
+            "mode": self.window_mode,
+            "reference_size": self.window_reference_size,
+            "depth": self.window_depth,
+        }
         changes = {k: v for k, v in asked.items() if v is not None}
         if not changes and self.window_scale_step is None:
             return settings
-        if settings.window.mode != "detector":
+        if settings.window.mode == "fixed":
             raise ValueError(f"{self.model} has fixed group windows: no window settings to set")
         grid = settings.grid
         if self.window_scale_step is not None:
