@@ -4,8 +4,8 @@ Run by ``make bench`` (``python benchmarks/speed.py``). In one run, medians over
 ``--repeats`` runs of: the 25 group warps, the vanilla CNN over them (sampled at the
 keypoints) in fp32 and bf16, the same network run the authors' way (25 batch-1 passes
 of plain PyTorch modules: ``nn.InstanceNorm2d``, default NCHW layout), the group CNN,
-the whole describe step of gift (fp32, bf16) and of gift-dw (detector windows: 8 scales
-x 8 rotations; fp32, bf16), each fp32 one also with its passes in order instead of side
+the whole describe step of gift (fp32, bf16) and of gift-dw (detector windows: 11 half-octave
+scales x 8 rotations; fp32, bf16), each fp32 one also with its passes in order instead of side
 by side in threads (giftcli/runtime/thread_jobs.py), OpenCV SIFT, and the machine's
 float32 matmul rate. The CNN's FLOPs are counted from its layer shapes. Weights are
 seeded random ones: speed does not depend on them. Then the folder throughput: whole
@@ -222,13 +222,13 @@ def main() -> None:
             "gift describe, fp32, passes in order": in_order_timed(
                 lambda: model.describe(image, keypoints), args.repeats
             ),
-            "gift-dw describe (8x8 group), fp32": timed(
+            "gift-dw describe (11x8 group), fp32": timed(
                 lambda: windowed.describe(image, dog.xy, dog.sizes, dog.angles), args.repeats
             ),
             "gift-dw describe, fp32, passes in order": in_order_timed(
                 lambda: windowed.describe(image, dog.xy, dog.sizes, dog.angles), args.repeats
             ),
-            "gift-dw describe (8x8 group), bf16": timed(
+            "gift-dw describe (11x8 group), bf16": timed(
                 lambda: windowed.describe(image, dog.xy, dog.sizes, dog.angles, dtype=bf16),
                 args.repeats,
             ),

@@ -116,7 +116,10 @@ def test_resize_max_reports_original_coordinates(tmp_path):
 
 def test_bad_inputs_fail_alone(weights_env, image_dir, tmp_path, monkeypatch):
     out = tmp_path / "feats.h5"
-    assert run(image_dir, "-o", out, *FAST).exit_code == 0
+    # gift's coarsest warp is 1/16 of the image: 24x24 px leaves it under one CNN cell
+    # (gift-dw's half-octave window reaches only 1/4, so it can describe that image)
+    args = [*FAST, "--descriptor", "gift"]
+    assert run(image_dir, "-o", out, *args).exit_code == 0
     before = {n: read_features(out, n) for n in list_h5_names(out)}
     expected = write_bad_images(image_dir / "bad")
     write_image(image_dir / "bad/tiny.png", make_texture(24, 24))
@@ -133,7 +136,7 @@ def test_bad_inputs_fail_alone(weights_env, image_dir, tmp_path, monkeypatch):
         return real_open(file, *args, **kwargs)
 
     monkeypatch.setattr(images, "open", locked_open, raising=False)
-    result = run(image_dir, "-o", out, *FAST)
+    result = run(image_dir, "-o", out, *args)
     assert result.exit_code == 1
     lines = result.stderr.splitlines()
     for name, message in expected.items():

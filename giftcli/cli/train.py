@@ -118,20 +118,20 @@ from .policy import fail, logger, setup_logging
     type=click.FloatRange(min=0.0, min_open=True),
     default=None,
     help="gift-dw: keypoint diameter in px whose group window starts at full resolution "
-    "[default: the architecture's, 3.0]",
+    "[default: the architecture's, 2.0]",
 )
 @click.option(
     "--window-scale-step",
     type=click.FloatRange(min=0.0, max=1.0, min_open=True, max_open=True),
     default=None,
     help="gift-dw: scale ratio between the levels of a window (0.7071: half octaves, "
-    "a window spans 2 octaves) [default: the architecture's, 0.5]",
+    "a window spans 2 octaves; 0.5: octaves) [default: the architecture's, 0.7071]",
 )
 @click.option(
     "--window-depth",
     type=click.IntRange(min=5),
     default=None,
-    help="gift-dw: scale levels of the sampled pyramid [default: the architecture's, 8]",
+    help="gift-dw: scale levels of the sampled pyramid [default: the architecture's, 11]",
 )
 @click.option(
     "--window-sizes",

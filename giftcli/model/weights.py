@@ -17,6 +17,7 @@ import io
 import json
 import logging
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -36,11 +37,12 @@ ARCHITECTURES: dict[str, ModelSettings] = {
         "gift",
         (16, 32, 32, 32),
         (1,),
-        GIFT_GRID,
-        window=GroupWindow("detector", reference_size=2.0, interpolate=True),
+        replace(GIFT_GRID, scale_step=0.7071),
+        window=GroupWindow("detector", depth=11, reference_size=2.0, interpolate=True),
     ),
 }
-"""The architecture of each learned descriptor name."""
+"""The architecture of each learned descriptor name (``gift-dw``: half-octave levels,
+a window spans 2 octaves of an 11-level pyramid, 1 .. 1/32)."""
 
 WEIGHTS_ENV = "GIFT_WEIGHTS_DIR"
 
