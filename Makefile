@@ -82,7 +82,7 @@ train: install data
 	$(TRAIN) --model gift --stage2-steps 1600 --val-every 400 --mining random --motion wide-half \
 		--stage1-from runs/gift/stage1-extractor.pt -o weights/gift.pt --run-dir runs/gift-w
 	$(TRAIN) --model gift-dw --stage2-steps 800 --val-every 200 --mining random --motion wide-half \
-		--window-reference-size 2.0 \
+		--window-reference-size 2.0 --window-scale-step 0.7071 --window-depth 11 \
 		--stage1-from runs/gift/stage1-extractor.pt -o weights/gift-dw.pt --run-dir runs/gift-dw
 	$(TRAIN) --model gift-r --stage2-steps 800 --val-every 200 --mining random --motion wide-full \
 		--stage1-from runs/gift/stage1-extractor.pt -o weights/gift-r.pt --run-dir runs/gift-r-wide
