@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -10,8 +12,10 @@ from test_invariance import rotate_clockwise
 
 from giftcli.features.descriptors import load_descriptor
 from giftcli.features.detectors import DoGDetector
+from giftcli.model.descriptor_models import build_model
 from giftcli.model.group_sampling import GIFT_GRID, GIFT_R_GRID
 from giftcli.model.group_windows import GroupWindow, select_windows, usable_depth, window_starts
+from giftcli.model.weights import ARCHITECTURES
 from giftcli.types import Keypoints
 
 DETECTOR = GroupWindow("detector", depth=8, reference_size=3.0)
@@ -63,6 +67,31 @@ def test_scale_window_keeps_the_fixed_rotations():
     scale_start, rot_start = window_starts(window, GIFT_GRID, 8, sizes, angles, 3)
     assert scale_start.tolist() == [0, 2, 3] and not rot_start.any()
     assert GroupWindow.from_dict(window.to_dict()) == window
+
+
+@pytest.mark.parametrize("mode", ["scale", "detector"])
+def test_only_the_detector_window_reads_the_orientation(mode):
+    """The same keypoints at other DoG angles: ``scale`` descriptors stay the same,
+    ``detector`` ones move, and both move with the size (seeded random weights)."""
+    torch.manual_seed(0)
+    dw = ARCHITECTURES["gift-dw"]
+    model = build_model(replace(dw, window=replace(dw.window, mode=mode))).eval()
+    image = make_texture(96, 128, seed=4)
+    xy = np.array([[40.0, 30.0], [80.0, 50.0], [64.0, 48.0]])
+    sizes, angles = np.array([3.0, 6.0, 4.0]), np.array([0.0, 30.0, 200.0])
+    base = model.describe(image, xy, sizes, angles)
+    turned = model.describe(image, xy, sizes, angles + 90.0)
+    larger = model.describe(image, xy, sizes * 4.0, angles)
+
+    def moved(d):  # largest cosine distance to the base descriptors
+        return float((1.0 - (d * base).sum(1)).max())
+
+    # measured with these seeded weights: turned 0 (scale) / 2.0e-3 (detector), larger 1.2e-2
+    if mode == "scale":
+        np.testing.assert_allclose(turned, base, atol=1e-6)
+    else:
+        assert moved(turned) > 1e-3
+    assert moved(larger) > 5e-3
 
 
 def test_select_windows_gathers_the_right_elements():
