@@ -140,6 +140,16 @@ def test_train_killed_and_resumed_gives_the_same_weights(train_images, tmp_path,
     assert steps == [["stage1", str(i)] for i in range(1, 7)] + [["stage2", "1"], ["stage2", "2"]]
 
 
+@pytest.mark.parametrize("option", [["--window", "scale"], ["--window-depth", "9"]])
+def test_train_refuses_window_options_for_fixed_windows(train_images, tmp_path, option) -> None:
+    run = tmp_path / "run"
+    args = [str(train_images), "-o", str(tmp_path / "w.pt"), "--run-dir", str(run)]
+    result = CliRunner().invoke(cli, ["train", *args, "--model", "gift", *option, *TINY])
+    assert result.exit_code == 2, result.output
+    assert "--model gift: gift has fixed group windows" in result.output
+    assert not run.exists() and not (tmp_path / "w.pt").exists()
+
+
 @pytest.mark.parametrize("sizes", ["2", "3,2", "a,b", "0,4"])
 def test_train_refuses_bad_window_sizes(train_images, tmp_path, sizes) -> None:
     args = [str(train_images), "-o", str(tmp_path / "w.pt"), "--model", "gift-dw"]

@@ -10,7 +10,7 @@ from ..model.weights import ARCHITECTURES
 from ..training.homography_modes import MOTION_MIXES
 from ..training.triplet_loss import MINING_RULES
 from .options import device_option, precision_option, quiet_option
-from .policy import fail, logger, setup_logging
+from .policy import fail, logger, setup_logging, usage_error
 
 
 @click.command()
@@ -221,6 +221,10 @@ def train(
             window_sizes=sizes,
         ),
     )
+    try:
+        config.model_settings()
+    except ValueError as e:  # window options for a model without detector windows
+        usage_error(f"--model {model}: {e}")
     trainer = Trainer(
         config,
         [image_dir / n for n in names],

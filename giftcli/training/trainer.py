@@ -87,7 +87,9 @@ class TrainConfig:
         if not changes and self.window_scale_step is None:
             return settings
         if settings.window.mode == "fixed":
-            raise ValueError(f"{self.model} has fixed group windows: no window settings to set")
+            raise ValueError(
+                f"{self.model} has fixed group windows: the window settings are for gift-dw"
+            )
         grid = settings.grid
         if self.window_scale_step is not None:
             grid = replace(grid, scale_step=self.window_scale_step)
