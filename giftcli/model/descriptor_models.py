@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -96,9 +96,7 @@ class GIFTModel(nn.Module):
         if window.mode != "fixed":
             height, width = image.shape[:2]
             depth = usable_depth(width, height, grid, self.extractor.stride)
-            grid = GroupGrid(
-                max(depth, window.span(self.grid)), grid.scale_step, grid.rotations_deg, grid.cyclic
-            )
+            grid = replace(grid, num_scales=max(depth, window.span(self.grid)))
         with torch.no_grad():
             gfeats = compute_group_features(
                 self.extractor, image, keypoints, grid, device, batched=batched, dtype=dtype

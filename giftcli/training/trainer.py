@@ -127,6 +127,7 @@ class Trainer:
     ) -> None:
         if config.model not in ARCHITECTURES:
             raise ValueError(f"unknown model {config.model!r}; choose from {sorted(ARCHITECTURES)}")
+        self.settings = config.model_settings()  # before the run folder: bad window settings
         self.config = config
         self.image_paths = [Path(p) for p in image_paths]
         self.run_dir = Path(run_dir)
@@ -281,7 +282,7 @@ class Trainer:
         """Train every stage, register the best weights at ``output``; returns provenance."""
         cfg = self.config
         torch.manual_seed(cfg.seed)
-        model = build_model(cfg.model_settings()).to(self.device)
+        model = build_model(self.settings).to(self.device)
         dtype = DTYPES[cfg.precision]
         config_text = json.dumps(cfg.to_dict(), indent=2)
         data_text = "\n".join(str(p) for p in self.image_paths) + "\n"
