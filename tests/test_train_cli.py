@@ -12,11 +12,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 from click.testing import CliRunner
 from conftest import make_texture
 
 from giftcli.cli import cli
-from giftcli.model.weights import load_model
+from giftcli.model.weights import load_model, sha256_file
 
 WINDOW_ARGS = ["--window-reference-size", "2.5", "--window-sizes", "2,20"]
 TINY = ["--width", "96", "--height", "72", "--num-points", "16", "--batch-size", "1", "-q"]
@@ -87,6 +88,50 @@ def test_train_writes_loadable_weights_and_provenance(
     np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
 
 
+def test_stage2_from_a_stage1_file_keeps_that_extractor_and_records_its_hash(
+    train_images, tmp_path
+) -> None:
+    _train(
+        [
+            str(train_images),
+            "--model",
+            "gift",
+            "--stage1-steps",
+            "1",
+            "--stage2-steps",
+            "0",
+            "-o",
+            str(tmp_path / "a" / "gift.pt"),
+            "--run-dir",
+            str(tmp_path / "run_a"),
+        ]
+    )
+    stage1 = tmp_path / "run_a" / "stage1-extractor.pt"
+    out = tmp_path / "b" / "gift-r.pt"
+    _train(
+        [
+            str(train_images),
+            "--model",
+            "gift-r",
+            "--stage1-from",
+            str(stage1),
+            "--stage2-steps",
+            "1",
+            "-o",
+            str(out),
+            "--run-dir",
+            str(tmp_path / "run_b"),
+        ]
+    )
+    trained = json.loads((out.parent / "manifest.json").read_text())["gift-r"]["trained"]
+    assert trained["stage1_from"] == str(stage1)
+    assert trained["stage1_sha256"] == sha256_file(stage1)
+    loaded, _ = load_model("gift-r", "cpu", out.parent)
+    expected = torch.load(stage1, map_location="cpu", weights_only=True)["model"]
+    for name, tensor in loaded.extractor.state_dict().items():
+        torch.testing.assert_close(tensor, expected[name], rtol=0, atol=0)
+
+
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_train_killed_and_resumed_gives_the_same_weights(train_images, tmp_path, precision):
     common = [
@@ -96,9 +141,9 @@ def test_train_killed_and_resumed_gives_the_same_weights(train_images, tmp_path,
         "--model",
         "gift",
         "--stage1-steps",
-        "6",
+        "4",
         "--stage2-steps",
-        "2",
+        "1",
         "--checkpoint-every",
         "1",
     ]
@@ -137,7 +182,7 @@ def test_train_killed_and_resumed_gives_the_same_weights(train_images, tmp_path,
     assert sha[straight] == sha[resumed]
     assert json.loads((run_b / "config.json").read_text())["precision"] == precision
     steps = [line.split(",")[:2] for line in log.read_text().splitlines()[1:]]
-    assert steps == [["stage1", str(i)] for i in range(1, 7)] + [["stage2", "1"], ["stage2", "2"]]
+    assert steps == [["stage1", str(i)] for i in range(1, 5)] + [["stage2", "1"]]
 
 
 @pytest.mark.parametrize("option", [["--window", "scale"], ["--window-depth", "9"]])

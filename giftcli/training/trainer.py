@@ -26,7 +26,7 @@ import torch
 from ..model.descriptor_models import ModelSettings, VCNNModel, build_model, describe_with_cnn
 from ..model.group_sampling import GIFT_GRID
 from ..model.precision import DTYPES
-from ..model.weights import ARCHITECTURES, register_weights, save_torch_atomic
+from ..model.weights import ARCHITECTURES, register_weights, save_torch_atomic, sha256_file
 from ..runtime.atomic import atomic_write_text
 from ..runtime.progress import progress_bar
 from .loss_terms import stage1_terms, stage2_terms, vcnn_terms
@@ -342,6 +342,7 @@ class Trainer:
             "train_seconds_this_run": round(time.time() - t0, 1),
             "validation_mean_pck5": scores,
             "stage1_from": str(self.stage1_from) if self.stage1_from else None,
+            "stage1_sha256": sha256_file(self.stage1_from) if self.stage1_from else None,
             "device": str(self.device),
         }
         digest = register_weights(cfg.model, model.cpu(), output, provenance)
