@@ -40,7 +40,7 @@ from giftcli.io.images import ImageError, list_images, read_image
 from giftcli.runtime.atomic import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
-DESCRIPTORS = "gift-dw,gift,gift-r,vcnn,sift"
+DESCRIPTORS = "gift-dw,gift-s,gift,gift-r,vcnn,sift"
 MAX_KEYPOINTS = 1024
 SCENE_ROWS = (
     ("failed pairs", "num_failed", "{:.0f}"),

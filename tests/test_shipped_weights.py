@@ -6,13 +6,15 @@ contrast and sensor noise, plus the exact homography ``H_1_2``.
 
 The score is the precision at 3 px of mutual nearest-neighbour matches between the
 512 strongest DoG keypoints of each image. Chance is measured, not assumed: the same
-matching with image 2's descriptors shuffled among its keypoints.
+matching with image 2's descriptors shuffled among its keypoints. ``gift-s``, which reads
+``gift-dw``'s weights upright, is tested on a 2x upright zoom of the same crop instead.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -29,27 +31,43 @@ MIN_PRECISION = {"gift-dw": 0.48, "gift-r": 0.5, "gift": 0.25, "vcnn": 0.03}
 half of what each shipped model measures; the values are in docs/model.md)."""
 
 
-def _precision(d0: np.ndarray, d1: np.ndarray, xy0: np.ndarray, xy1: np.ndarray) -> float:
+def _precision(
+    d0: np.ndarray, d1: np.ndarray, xy0: np.ndarray, xy1: np.ndarray, H: np.ndarray
+) -> float:
     sim = d0 @ d1.T
     nn01, nn10 = sim.argmax(1), sim.argmax(0)
     mutual = np.flatnonzero(nn10[nn01] == np.arange(len(d0)))
-    H = np.loadtxt(PAIR / "H_1_2")
     err = np.linalg.norm(project_points(H, xy0[mutual]) - xy1[nn01[mutual]], axis=1)
     return float((err < 3).mean()) if len(mutual) else 0.0
 
 
-def rotation_scores(name: str) -> tuple[float, float]:
-    """(precision, chance precision) of a shipped model on the rot90 pair."""
-    img0, img1 = read_image(PAIR / "1.png"), read_image(PAIR / "2.png")
+def pair_scores(
+    name: str, img0: np.ndarray, img1: np.ndarray, H: np.ndarray
+) -> tuple[float, float]:
+    """(precision, chance precision) of a shipped model on a pair related by ``H``."""
     detector = DoGDetector(max_keypoints=512)
     desc = load_descriptor(name, "cpu")
     k0, k1 = detector.detect(img0), detector.detect(img1)
     d0, d1 = desc.describe(img0, k0), desc.describe(img1, k1)
     rng = np.random.default_rng(0)
     chance = np.mean(
-        [_precision(d0, d1[rng.permutation(len(d1))], k0.xy, k1.xy) for _ in range(20)]
+        [_precision(d0, d1[rng.permutation(len(d1))], k0.xy, k1.xy, H) for _ in range(20)]
     )
-    return _precision(d0, d1, k0.xy, k1.xy), float(chance)
+    return _precision(d0, d1, k0.xy, k1.xy, H), float(chance)
+
+
+def rotation_scores(name: str) -> tuple[float, float]:
+    """(precision, chance precision) of a shipped model on the rot90 pair."""
+    img0, img1 = read_image(PAIR / "1.png"), read_image(PAIR / "2.png")
+    return pair_scores(name, img0, img1, np.loadtxt(PAIR / "H_1_2"))
+
+
+def zoom_scores(name: str) -> tuple[float, float]:
+    """(precision, chance precision) on a 2x upright zoom into the centre of rot90's 1.png."""
+    img0 = read_image(PAIR / "1.png")
+    H = np.array([[2.0, 0, -160], [0, 2, -120], [0, 0, 1]])
+    img1 = cv2.warpPerspective(img0, H, (img0.shape[1], img0.shape[0]), flags=cv2.INTER_LINEAR)
+    return pair_scores(name, img0, img1, H)
 
 
 def test_every_shipped_model_is_in_the_manifest() -> None:
@@ -62,3 +80,15 @@ def test_shipped_model_matches_a_90_degree_rotation(name: str) -> None:
     precision, chance = rotation_scores(name)
     assert precision >= MIN_PRECISION[name], f"{name}: precision {precision:.3f}"
     assert precision >= 10 * chance, f"{name}: {precision:.3f} vs chance {chance:.4f}"
+
+
+def test_gift_s_reads_the_gift_dw_weights_upright() -> None:
+    """``gift-s`` is ``gift-dw``'s file with the scale window alone: the same sha256, no
+    orientation read, and better than the fixed windows of ``gift`` under a 2x zoom
+    (measured: 0.52 against 0.34)."""
+    upright, dw = load_descriptor("gift-s", "cpu"), load_descriptor("gift-dw", "cpu")
+    assert upright.sha256 == dw.sha256
+    assert upright.model.settings.window.mode == "scale" and not upright.uses_orientation
+    precision, chance = zoom_scores("gift-s")
+    assert precision >= 0.4 and precision >= 10 * chance, f"{precision:.3f} vs {chance:.4f}"
+    assert precision > zoom_scores("gift")[0] + 0.1

@@ -1,7 +1,8 @@
 """Descriptors behind one interface: ``describe(image, keypoints) -> (N, D)``.
 
 ``gift`` and ``gift-r`` are the GIFT networks, ``gift-dw`` GIFT with its group windows
-placed by each keypoint's detected scale and orientation, ``vcnn`` the paper's
+placed by each keypoint's detected scale and orientation, ``gift-s`` the same weights
+with the scale window alone (upright), ``vcnn`` the paper's
 vanilla-CNN baseline and ``sift`` OpenCV's SIFT computed at the detector's keypoints
 (with their DoG scale and orientation). Every descriptor is float32 and L2-normalised;
 learned ones compute in the precision they were built with (giftcli/model/precision.py).
@@ -20,15 +21,16 @@ from ..io.images import to_gray
 from ..model.descriptor_models import GIFTModel, VCNNModel
 from ..model.networks import l2_normalize
 from ..model.precision import DTYPES, resolve_precision
-from ..model.weights import ARCHITECTURES, WeightsError, load_model
+from ..model.weights import ARCHITECTURES, READINGS, WeightsError, load_model
 from ..runtime.devices import resolve_device
 from ..types import Keypoints
 
 logger = logging.getLogger("giftcli")
 
-DESCRIPTORS = ("gift", "gift-dw", "gift-r", "vcnn", "sift")
+DESCRIPTORS = ("gift", "gift-dw", "gift-s", "gift-r", "vcnn", "sift")
 """The descriptors by name (``--descriptor``), in table order: every learned
-architecture of :data:`giftcli.model.weights.ARCHITECTURES`, and SIFT."""
+architecture of :data:`giftcli.model.weights.ARCHITECTURES`, ``gift-s`` (``gift-dw``'s
+weights read upright, :data:`giftcli.model.weights.READINGS`), and SIFT."""
 
 
 def as_keypoints(keypoints: Keypoints | np.ndarray) -> Keypoints:
@@ -108,7 +110,7 @@ def load_descriptor(
         ValueError: an unknown name.
         WeightsError: the weights are missing or do not fit.
     """
-    if name not in DESCRIPTORS or (name != "sift" and name not in ARCHITECTURES):
+    if name not in DESCRIPTORS or (name != "sift" and name not in {*ARCHITECTURES, *READINGS}):
         raise ValueError(f"unknown descriptor {name!r}; choose from {list(DESCRIPTORS)}")
     device = resolve_device(device) if isinstance(device, str) else device
     precision = resolve_precision(precision, device)

@@ -28,6 +28,7 @@ PRESETS: dict[str, ExtractSettings] = {
     "gift-dog-4k": ExtractSettings("gift"),
     "gift-r-dog-4k": ExtractSettings("gift-r"),
     "gift-dw-dog-4k": ExtractSettings("gift-dw"),
+    "gift-s-dog-4k": ExtractSettings("gift-s"),
     "vcnn-dog-4k": ExtractSettings("vcnn"),
     "sift-dog-4k": ExtractSettings("sift"),
     "gift-dog-2k": ExtractSettings("gift", max_keypoints=2048),

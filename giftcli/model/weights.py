@@ -44,6 +44,11 @@ ARCHITECTURES: dict[str, ModelSettings] = {
 """The architecture of each learned descriptor name (``gift-dw``: half-octave levels,
 a window spans 2 octaves of an 11-level pyramid, 1 .. 1/32)."""
 
+READINGS: dict[str, tuple[str, str]] = {"gift-s": ("gift-dw", "scale")}
+"""Descriptor names that read another model's weights with another window mode:
+``gift-s`` is ``gift-dw`` read upright (the scale window follows the detector, the
+rotations stay -90 .. 90 deg), for collections without large in-plane turns."""
+
 WEIGHTS_ENV = "GIFT_WEIGHTS_DIR"
 
 logger = logging.getLogger("giftcli")
@@ -95,7 +100,7 @@ def _train_hint(name: str) -> str:
 def load_model(
     name: str, device: torch.device | str = "cpu", directory: Path | None = None
 ) -> tuple[GIFTModel | VCNNModel, str]:
-    """Load a shipped model by name.
+    """Load a shipped model by name (an architecture, or a reading of one: :data:`READINGS`).
 
     Returns:
         ``(model, sha256)``, the model in eval mode on ``device``.
@@ -104,31 +109,35 @@ def load_model(
         WeightsError: unknown name, missing file, sha256 or state-dict mismatch.
     """
     directory = directory or weights_dir()
-    if name not in ARCHITECTURES:
-        raise WeightsError(f"unknown model {name!r}; choose from {sorted(ARCHITECTURES)}")
-    entry = read_manifest(directory).get(name)
+    stored, window_mode = READINGS.get(name, (name, None))
+    if stored not in ARCHITECTURES:
+        known = sorted([*ARCHITECTURES, *READINGS])
+        raise WeightsError(f"unknown model {name!r}; choose from {known}")
+    entry = read_manifest(directory).get(stored)
     if entry is None:
         raise WeightsError(
-            f"no weights for {name!r} in {directory / 'manifest.json'}; {_train_hint(name)}"
+            f"no weights for {stored!r} in {directory / 'manifest.json'}; {_train_hint(stored)}"
         )
     path = directory / entry["file"]
     if not path.is_file():
-        raise WeightsError(f"weights file {path} for {name!r} is missing; {_train_hint(name)}")
+        raise WeightsError(f"weights file {path} for {stored!r} is missing; {_train_hint(stored)}")
     digest = sha256_file(path)
     if digest != entry["sha256"]:
         raise WeightsError(
             f"{path}: sha256 {digest} does not match the manifest's {entry['sha256']}"
         )
     settings = ModelSettings.from_dict(entry["settings"])
-    differences = settings_differences(ARCHITECTURES[name], settings)
+    differences = settings_differences(ARCHITECTURES[stored], settings)
     if differences:
         logger.warning(
             "%s: %s was trained with other settings than its architecture (%s); "
             "built as the manifest says",
             directory / "manifest.json",
-            name,
+            stored,
             ", ".join(differences),
         )
+    if window_mode is not None:
+        settings = replace(settings, window=replace(settings.window, mode=window_mode))
     model = build_model(settings)
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)

@@ -22,13 +22,21 @@ GB = 1e9
 BYTES_PER_MEGAPIXEL = {
     "gift": 1.3e9,
     "gift-dw": 2.5e9,
+    "gift-s": 2.5e9,
     "gift-r": 2.5e9,
     "vcnn": 0.5e9,
     "sift": 0.25e9,
 }
 """Peak memory per megapixel described, by descriptor (DoG detection included)."""
 
-BYTES_PER_KEYPOINT = {"gift": 3000, "gift-dw": 3000, "gift-r": 3000, "vcnn": 500, "sift": 2000}
+BYTES_PER_KEYPOINT = {
+    "gift": 3000,
+    "gift-dw": 3000,
+    "gift-s": 3000,
+    "gift-r": 3000,
+    "vcnn": 500,
+    "sift": 2000,
+}
 """Peak memory per keypoint described, by descriptor."""
 
 FIXED_BYTES = 100_000_000
