@@ -22,7 +22,7 @@ GB = 1e9
 BYTES_PER_MEGAPIXEL = {
     "gift": 1.3e9,
     "gift-dw": 2.5e9,
-    "gift-s": 2.5e9,
+    "gift-s": 2.5e9,  # gift-dw's figure, an upper bound (5/8 of its warps), not measured apart
     "gift-r": 2.5e9,
     "vcnn": 0.5e9,
     "sift": 0.25e9,
