@@ -514,13 +514,13 @@ def test_memory_guard_refuses_with_the_resize_max_that_fits(weights_env, tmp_pat
     side = DescribeCost("gift", max_keypoints=4096).fitting_side(640, 480, int(0.4 * GB))
     assert refused == (
         f"gift: error: {root / 'big.png'}: describing it with gift at 640x480 px needs about "
-        f"0.5 GB, more than the 0.4 GB available; use --resize-max {side} or less "
-        "(about 1.30 GB per megapixel)"
+        f"0.7 GB, more than the 0.4 GB available; use --resize-max {side} or less "
+        "(about 1.80 GB per megapixel)"
     )
     assert list_h5_names(out) == ["small.png"]
     args[args.index("0")] = str(side)
     assert gift(*args, "--overwrite").exit_code == 0
-    assert read_attrs(out)["resize_max"] == side == 540
+    assert read_attrs(out)["resize_max"] == side == 460
 
 
 def test_an_image_out_of_gpu_memory_fails_alone(tmp_path, monkeypatch):

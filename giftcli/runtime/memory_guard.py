@@ -5,9 +5,11 @@ Detecting and describing an image needs memory in proportion to its pixels (afte
 ``gift-r``, one CNN pass for ``vcnn``, OpenCV's scale space for ``sift`` and the DoG
 detector; and a little per keypoint. The costs below are peak resident memory above
 the process's own (libraries, weights), measured with ``/usr/bin/time -v`` on the CPU
-at 0.5 to 4 megapixels, with DoG and with dense grids, and rounded up (the numbers
-are in docs/performance.md). An image that would need more than there is is refused
-with the ``--resize-max`` that fits, instead of being killed by the kernel.
+at 0.5 to 4 megapixels, with DoG and with dense grids: the largest per-megapixel figure
+of any size and run, plus about 10 % (the describe passes that run side by side make
+the peak vary by up to 12 % between runs; the numbers are in docs/performance.md). An
+image that would need more than there is is refused with the ``--resize-max`` that
+fits, instead of being killed by the kernel.
 """
 
 from __future__ import annotations
@@ -20,10 +22,10 @@ from ..io.images import ImageError, resized_size
 GB = 1e9
 
 BYTES_PER_MEGAPIXEL = {
-    "gift": 1.3e9,
-    "gift-dw": 2.5e9,
-    "gift-s": 2.5e9,  # gift-dw's figure, an upper bound (5/8 of its warps), not measured apart
-    "gift-r": 2.5e9,
+    "gift": 1.8e9,
+    "gift-dw": 3.1e9,
+    "gift-s": 1.8e9,
+    "gift-r": 3.2e9,
     "vcnn": 0.5e9,
     "sift": 0.25e9,
 }
