@@ -1,8 +1,8 @@
 """The memory guard of ``gift extract``: what describing an image costs, what there is.
 
 Detecting and describing an image needs memory in proportion to its pixels (after
-``--resize-max``): the CNN's feature maps over the 25 group warps for ``gift`` and
-``gift-r``, one CNN pass for ``vcnn``, OpenCV's scale space for ``sift`` and the DoG
+``--resize-max``): the CNN's feature maps over the group warps for the GIFT
+descriptors, one CNN pass for ``vcnn``, OpenCV's scale space for ``sift`` and the DoG
 detector; and a little per keypoint. The costs below are peak resident memory above
 the process's own (libraries, weights), measured with ``/usr/bin/time -v`` on the CPU
 at 0.5 to 4 megapixels, with DoG and with dense grids: the largest per-megapixel figure
