@@ -232,7 +232,15 @@ def test_ctrl_c_keeps_what_is_done_says_so_and_exits_130(weights_env, tmp_path):
     root = images(tmp_path / "images", 24)
     out = tmp_path / "feats.h5"
     args = [str(a) for a in (*GIFT, "extract", root, "-o", out, *LEARNED)]
-    proc = subprocess.Popen(args, env=weights_env, stderr=subprocess.PIPE, text=True)
+    # A test run started in the background of a script inherits SIGINT ignored, and
+    # so would the run: give it the default disposition, as a terminal's command has.
+    proc = subprocess.Popen(
+        args,
+        env=weights_env,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     wait_for(lambda: len(staged(out)) >= 3, proc)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=300)
