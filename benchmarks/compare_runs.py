@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-SPLITS = ("illum", "view", "es", "er")
+from giftcli.data.synthetic_views import SPLITS
 
 
 def load_run(spec: str) -> tuple[dict[str, dict[str, float]], dict | None]:
@@ -90,4 +89,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

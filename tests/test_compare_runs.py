@@ -7,8 +7,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+from giftcli.data.synthetic_views import SPLITS
+
 SCRIPT = Path(__file__).parents[1] / "benchmarks" / "compare_runs.py"
-SPLITS = ("illum", "view", "es", "er")
 
 
 def write_run(folder: Path, name: str, pck: dict[str, list[float]]) -> str:
