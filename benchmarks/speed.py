@@ -6,7 +6,8 @@ keypoints) in fp32 and bf16, the same network run the authors' way (25 batch-1 p
 of plain PyTorch modules: ``nn.InstanceNorm2d``, default NCHW layout), the group CNN,
 the whole describe step of gift (fp32, bf16) and of gift-dw (detector windows: 11 half-octave
 scales x 8 rotations; fp32, bf16), each fp32 one also with its passes in order instead of side
-by side in threads (giftcli/runtime/thread_jobs.py), OpenCV SIFT, and the machine's
+by side in threads (giftcli/runtime/thread_jobs.py) and with PyTorch's InstanceNorm ops
+instead of the fused native kernel (giftcli/model/fused_norm.py), OpenCV SIFT, and the machine's
 float32 matmul rate. The CNN's FLOPs are counted from its layer shapes. Weights are
 seeded random ones: speed does not depend on them. Then the folder throughput: whole
 ``gift extract`` processes (start-up included) over ``--folder-images`` 480x360 photos
@@ -41,6 +42,7 @@ from torch import nn
 
 from giftcli.features.detectors import DoGDetector
 from giftcli.io.images import read_image, to_gray
+from giftcli.model import fused_norm
 from giftcli.model.descriptor_models import build_model
 from giftcli.model.group_features import group_features_from_warps, sample_feature_map
 from giftcli.model.group_sampling import GIFT_GRID, GroupWarps, warp_group
@@ -63,6 +65,12 @@ ENV_KEYS = ("OMP_WAIT_POLICY", "THP_MEM_ALLOC_ENABLE", "OMP_NUM_THREADS")
 def in_order_timed(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
     """:func:`timed` with describe's passes one after the other (no thread jobs)."""
     with in_order():
+        return timed(fn, repeats)
+
+
+def torch_norm_timed(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
+    """:func:`timed` with PyTorch's InstanceNorm ops instead of the fused native kernel."""
+    with fused_norm.disabled():
         return timed(fn, repeats)
 
 
@@ -222,10 +230,16 @@ def main() -> None:
             "gift describe, fp32, passes in order": in_order_timed(
                 lambda: model.describe(image, keypoints), args.repeats
             ),
+            "gift describe, fp32, PyTorch norm": torch_norm_timed(
+                lambda: model.describe(image, keypoints), args.repeats
+            ),
             "gift-dw describe (11x8 group), fp32": timed(
                 lambda: windowed.describe(image, dog.xy, dog.sizes, dog.angles), args.repeats
             ),
             "gift-dw describe, fp32, passes in order": in_order_timed(
+                lambda: windowed.describe(image, dog.xy, dog.sizes, dog.angles), args.repeats
+            ),
+            "gift-dw describe, fp32, PyTorch norm": torch_norm_timed(
                 lambda: windowed.describe(image, dog.xy, dog.sizes, dog.angles), args.repeats
             ),
             "gift-dw describe (11x8 group), bf16": timed(

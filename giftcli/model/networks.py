@@ -4,8 +4,9 @@ Pure ``nn.Module`` code: no I/O, no device choice, no image handling.
 
 Precision: every network runs in the dtype of its input (float32 or bfloat16). Weights
 stay float32 (the master copy training updates) and are cast per call; InstanceNorm
-accumulates its statistics in float32, and the outputs are L2-normalised in float32.
-See giftcli/model/precision.py and docs/performance.md.
+accumulates its statistics in float32 (in double in the fused kernel of
+giftcli/model/fused_norm.py), and the outputs are L2-normalised in float32. See
+giftcli/model/precision.py and docs/performance.md.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from giftcli.model import fused_norm
 
 
 def l2_normalize(x: torch.Tensor, dim: int = 1, eps: float = 1e-6) -> torch.Tensor:
@@ -64,8 +67,11 @@ class InstanceNorm(nn.Module):
     :class:`VanillaCNN` runs channels-last, and it computes mean and variance in two
     cascaded-sum passes: PyTorch's channels-last batch-norm kernel sums sequentially and
     is off by up to 5e-3 on a 600x600 map. ``inplace`` (like ``nn.ReLU``'s) overwrites
-    the input when autograd is off. A bfloat16 input goes through PyTorch's group norm
+    the input when autograd is off; a channels-last CPU map is then normalised by the
+    fused native kernel of :mod:`giftcli.model.fused_norm` (two passes, sums in double)
+    where it is available. A bfloat16 input otherwise goes through PyTorch's group norm
     (one group per channel), which accumulates in float32 and keeps the memory format.
+    ``forward(x, relu=True)`` applies the ReLU that follows, fused where the kernel runs.
     See docs/performance.md.
     """
 
@@ -74,7 +80,13 @@ class InstanceNorm(nn.Module):
         self.eps = eps
         self.inplace = inplace
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, relu: bool = False) -> torch.Tensor:
+        if self.inplace and fused_norm.instance_norm_(x, self.eps, relu):
+            return x
+        out = self._normalize(x)
+        return relu_(out) if relu else out
+
+    def _normalize(self, x: torch.Tensor) -> torch.Tensor:
         if x.dtype == torch.bfloat16:
             return F.group_norm(x, x.shape[1], eps=self.eps)
         grad = torch.is_grad_enabled()
@@ -126,7 +138,18 @@ class VanillaCNN(nn.Module):
             raise InputTooSmallError(
                 f"a {w}x{h} px input is too small for a CNN of stride {self.stride}"
             )
-        out = self.layers(x.contiguous(memory_format=torch.channels_last))
+        out = x.contiguous(memory_format=torch.channels_last)
+        layers = list(self.layers)
+        i = 0
+        while i < len(layers):
+            # An InstanceNorm and the ReLU after it run as one (fused) step.
+            fuse = (
+                isinstance(layers[i], InstanceNorm)
+                and i + 1 < len(layers)
+                and isinstance(layers[i + 1], ReLU)
+            )
+            out = layers[i](out, relu=True) if fuse else layers[i](out)
+            i += 2 if fuse else 1
         return l2_normalize(out.float(), dim=1)
 
 
