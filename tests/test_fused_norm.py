@@ -6,6 +6,7 @@ import os
 import shutil
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 import torch
@@ -46,6 +47,7 @@ def test_kernel_builds_where_a_compiler_exists():
 @pytest.mark.parametrize("shape", [(3, 32, 37, 41), (1, 16, 90, 120), (2, 3, 5, 7), (4, 1, 9, 9)])
 def test_float32_matches_pytorch(shape, relu, threads):
     x = sample_map(*shape, torch.float32)
+    before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
         with torch.no_grad():
@@ -55,7 +57,7 @@ def test_float32_matches_pytorch(shape, relu, threads):
             fused = x.clone(memory_format=torch.channels_last)
             assert fused_norm.instance_norm_(fused, 1e-5, relu)
     finally:
-        torch.set_num_threads(2)
+        torch.set_num_threads(before)
     assert fused.is_contiguous(memory_format=torch.channels_last)
     torch.testing.assert_close(fused.double(), reference(x, relu), atol=1e-6, rtol=0)
     torch.testing.assert_close(fused, torch_path, atol=2e-6, rtol=0)
@@ -90,6 +92,13 @@ def test_declines_what_it_does_not_handle():
         with torch.set_grad_enabled(x.requires_grad):
             assert not fused_norm.instance_norm_(x, 1e-5, True)
         assert torch.equal(x.detach(), before)
+
+
+def test_disabled_holds_in_worker_threads():
+    """The describe passes run in worker threads: ``disabled()`` reaches them too."""
+    x = sample_map(1, 4, 5, 5, torch.float32)
+    with torch.no_grad(), fused_norm.disabled(), ThreadPoolExecutor(1) as pool:
+        assert not pool.submit(fused_norm.instance_norm_, x, 1e-5, False).result()
 
 
 def test_falls_back_when_the_build_fails(monkeypatch, tmp_path):

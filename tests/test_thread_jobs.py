@@ -1,7 +1,9 @@
-"""Jobs side by side in threads give the sequential results, in order, with the caller's
-grad mode, and leave PyTorch's thread count as it was."""
+"""Jobs side by side in threads give the sequential results, in order; with autograd on
+they run in order in the calling thread; PyTorch's thread count is left as it was."""
 
 from __future__ import annotations
+
+import threading
 
 import numpy as np
 import pytest
@@ -30,16 +32,26 @@ def test_results_come_back_in_order_and_the_thread_count_is_restored(two_threads
         seen.append(torch.get_num_threads())
         return x * x
 
-    assert map_jobs(job, list(range(9)), CPU) == [x * x for x in range(9)]
+    with torch.no_grad():
+        assert map_jobs(job, list(range(9)), CPU) == [x * x for x in range(9)]
     assert seen == [1] * 9  # one intra-op thread per job
     assert torch.get_num_threads() == 2
 
 
-def test_the_callers_grad_mode_holds_in_the_jobs(two_threads) -> None:
+def test_with_autograd_on_the_jobs_run_in_order_in_the_calling_thread(two_threads) -> None:
+    """Training: one thread numbers the graph, so the backward pass sums alike every run."""
     w = torch.ones(3, requires_grad=True)
+
+    def job(x: int) -> tuple[int, torch.Tensor]:
+        return threading.get_ident(), w * x
+
     with torch.no_grad():
-        assert not any(y.requires_grad for y in map_jobs(lambda x: w * x, [1, 2, 3], CPU))
-    assert all(y.requires_grad for y in map_jobs(lambda x: w * x, [1, 2, 3], CPU))
+        threaded = map_jobs(job, [1, 2, 3], CPU)
+    assert not any(y.requires_grad for _, y in threaded)
+    assert threading.get_ident() not in {ident for ident, _ in threaded}
+    ordered = map_jobs(job, [1, 2, 3], CPU)
+    assert all(y.requires_grad for _, y in ordered)
+    assert {ident for ident, _ in ordered} == {threading.get_ident()}
 
 
 def test_an_error_in_a_job_reaches_the_caller(two_threads) -> None:
@@ -48,7 +60,7 @@ def test_an_error_in_a_job_reaches_the_caller(two_threads) -> None:
             raise ValueError("bad item 2")
         return x
 
-    with pytest.raises(ValueError, match="bad item 2"):
+    with torch.no_grad(), pytest.raises(ValueError, match="bad item 2"):
         map_jobs(job, [1, 2, 3], CPU)
     assert torch.get_num_threads() == 2
 

@@ -132,8 +132,23 @@ def test_stage2_from_a_stage1_file_keeps_that_extractor_and_records_its_hash(
         torch.testing.assert_close(tensor, expected[name], rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_train_killed_and_resumed_gives_the_same_weights(train_images, tmp_path, precision):
+@pytest.fixture
+def threads(request):
+    """Run the test (and its subprocesses) with ``request.param`` intra-op threads."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(request.param)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("OMP_NUM_THREADS", str(request.param))
+        yield request.param
+    torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize(
+    ("precision", "threads"), [("fp32", 1), ("bf16", 1), ("fp32", 2)], indirect=["threads"]
+)
+def test_train_killed_and_resumed_gives_the_same_weights(
+    train_images, tmp_path, precision, threads
+):
     common = [
         str(train_images),
         "--precision",

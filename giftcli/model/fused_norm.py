@@ -38,7 +38,7 @@ BUILD_TIMEOUT_S = 120
 _lock = threading.Lock()
 _library: ctypes.CDLL | None = None
 _tried = False
-_state = threading.local()
+_enabled = True
 
 
 def cache_dir() -> Path:
@@ -120,14 +120,16 @@ def library() -> ctypes.CDLL | None:
 
 @contextlib.contextmanager
 def disabled() -> Iterator[None]:
-    """Within this block (in this thread), :func:`instance_norm_` declines: the PyTorch
-    path runs instead (the reference for tests and the speed benchmark)."""
-    before = getattr(_state, "disabled", False)
-    _state.disabled = True
+    """Within this block, :func:`instance_norm_` declines in every thread (the describe
+    passes run in worker threads): the PyTorch path runs instead, the reference for tests
+    and the speed benchmark. Process-wide; not meant to be entered by two threads at once."""
+    global _enabled
+    before = _enabled
+    _enabled = False
     try:
         yield
     finally:
-        _state.disabled = before
+        _enabled = before
 
 
 def instance_norm_(x: torch.Tensor, eps: float, relu: bool) -> bool:
@@ -138,7 +140,7 @@ def instance_norm_(x: torch.Tensor, eps: float, relu: bool) -> bool:
     untouched, use the PyTorch path).
     """
     if (
-        getattr(_state, "disabled", False)
+        not _enabled
         or torch.is_grad_enabled()
         or x.device.type != "cpu"
         or x.dtype not in (torch.float32, torch.bfloat16)

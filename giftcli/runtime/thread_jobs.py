@@ -50,16 +50,18 @@ def job_slots(device: torch.device) -> int:
 def map_jobs(fn: Callable[[T], R], items: Sequence[T], device: torch.device) -> list[R]:
     """``[fn(x) for x in items]``, the jobs spread over :func:`job_slots` threads.
 
-    The caller's grad mode holds in every job, and PyTorch's thread count is restored
-    afterwards.
+    With autograd on (training) the jobs run in order in the calling thread: autograd
+    numbers its graph nodes per thread, and the backward pass adds the jobs' gradients
+    in that order, so which thread ran which job would change the weights' last bits
+    and a training run would not be bit-reproducible. PyTorch's thread count is
+    restored afterwards.
     """
     threads = job_slots(device)
-    if threads < 2 or len(items) < 2:
+    if threads < 2 or len(items) < 2 or torch.is_grad_enabled():
         return [fn(x) for x in items]
-    grad = torch.is_grad_enabled()
 
     def job(x: T) -> R:
-        with torch.set_grad_enabled(grad):
+        with torch.no_grad():
             return fn(x)
 
     torch.set_num_threads(1)
