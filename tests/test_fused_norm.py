@@ -116,6 +116,23 @@ def test_falls_back_when_the_build_fails(monkeypatch, tmp_path):
     torch.testing.assert_close(out.double(), reference(x, True), atol=1e-6, rtol=0)
 
 
+@needs_compiler
+def test_builds_privately_when_the_cache_cannot_be_written(monkeypatch, tmp_path):
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(blocker))
+    monkeypatch.setattr(fused_norm, "_tried", False)
+    monkeypatch.setattr(fused_norm, "_library", None)
+    assert fused_norm.library() is not None
+    assert blocker.read_text() == ""
+    x = sample_map(2, 8, 10, 12, torch.float32)
+    with torch.no_grad():
+        assert fused_norm.instance_norm_(x, 1e-5, True)
+    torch.testing.assert_close(
+        x.double(), reference(sample_map(2, 8, 10, 12, torch.float32), True), atol=1e-6, rtol=0
+    )
+
+
 def test_switched_off_by_the_environment(monkeypatch):
     monkeypatch.setenv(fused_norm.ENV_SWITCH, "0")
     assert fused_norm.library() is None

@@ -8,7 +8,8 @@ read-write to normalise and clamp. docs/performance.md has the measurements.
 The kernel is compiled on first use with the system C compiler (``$CC``, else ``cc``;
 ``-O3 -march=native``) into a per-user cache, ``$XDG_CACHE_HOME/gift`` (else
 ``~/.cache/gift``), keyed by the source, the compiler and the CPU, and published there
-with an atomic rename, so concurrent first runs are safe. Where there is no compiler,
+with an atomic rename, so concurrent first runs are safe (where the cache is not
+writable, into a private temporary folder for the process). Where there is no compiler,
 the build fails or ``GIFT_FUSED_NORM=0`` is set, :func:`instance_norm_` answers
 ``False`` and callers take the PyTorch path, which gives the same numbers to float
 rounding.
@@ -76,7 +77,12 @@ def _build(compiler: str, target: Path) -> None:
 
 
 def _load() -> ctypes.CDLL | None:
-    """The compiled kernel, built on first use; ``None`` where it cannot be built."""
+    """The compiled kernel, built on first use; ``None`` where it cannot be built.
+
+    Where the cache cannot be written or loaded from (a read-only home, a ``noexec``
+    mount), the kernel is built into a private temporary folder for this process alone,
+    loaded, and the folder removed.
+    """
     compiler = shutil.which(os.environ.get("CC", "cc"))
     if compiler is None:
         return None
@@ -84,13 +90,21 @@ def _load() -> ctypes.CDLL | None:
     for part in (SOURCE.read_bytes(), compiler.encode(), " ".join(FLAGS).encode()):
         key.update(part + b"\0")
     key.update(_cpu_signature().encode())
-    target = cache_dir() / f"fused_norm-{key.hexdigest()[:16]}.so"
+    name = f"fused_norm-{key.hexdigest()[:16]}.so"
     try:
+        target = cache_dir() / name
         if not target.exists():
             _build(compiler, target)
         library = ctypes.CDLL(str(target))
-    except (OSError, subprocess.SubprocessError):
+    except subprocess.SubprocessError:
         return None
+    except OSError:
+        try:
+            with tempfile.TemporaryDirectory(prefix="gift-") as private:
+                _build(compiler, Path(private) / name)
+                library = ctypes.CDLL(str(Path(private) / name))
+        except (OSError, subprocess.SubprocessError):
+            return None
     fn = library.gift_instance_norm
     fn.restype = ctypes.c_int
     fn.argtypes = [
