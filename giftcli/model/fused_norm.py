@@ -98,7 +98,7 @@ def _load() -> ctypes.CDLL | None:
         library = ctypes.CDLL(str(target))
     except subprocess.SubprocessError:
         return None
-    except OSError:
+    except (OSError, RuntimeError):  # RuntimeError: no home folder to find
         try:
             with tempfile.TemporaryDirectory(prefix="gift-") as private:
                 _build(compiler, Path(private) / name)
