@@ -25,6 +25,23 @@ def pytest_configure(config: pytest.Config) -> None:
     torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """Within the block: ``n`` intra-op threads here and in subprocesses started from it
+    (``OMP_NUM_THREADS``); both restored afterwards."""
+    before, env = torch.get_num_threads(), os.environ.get("OMP_NUM_THREADS")
+    torch.set_num_threads(n)
+    os.environ["OMP_NUM_THREADS"] = str(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+        if env is None:
+            del os.environ["OMP_NUM_THREADS"]
+        else:
+            os.environ["OMP_NUM_THREADS"] = env
+
+
 def make_texture(height: int = 240, width: int = 320, seed: int = 0) -> np.ndarray:
     """A deterministic (H, W, 3) uint8 RGB image with blobs, edges and corners at many scales."""
     rng = np.random.default_rng(seed)

@@ -10,6 +10,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 import torch
+from conftest import torch_threads
 
 from giftcli.model import fused_norm
 from giftcli.model.networks import InstanceNorm
@@ -47,17 +48,12 @@ def test_kernel_builds_where_a_compiler_exists():
 @pytest.mark.parametrize("shape", [(3, 32, 37, 41), (1, 16, 90, 120), (2, 3, 5, 7), (4, 1, 9, 9)])
 def test_float32_matches_pytorch(shape, relu, threads):
     x = sample_map(*shape, torch.float32)
-    before = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        with torch.no_grad():
-            torch_path = x.clone(memory_format=torch.channels_last)
-            with fused_norm.disabled():
-                torch_path = InstanceNorm(inplace=True)(torch_path, relu=relu)
-            fused = x.clone(memory_format=torch.channels_last)
-            assert fused_norm.instance_norm_(fused, 1e-5, relu)
-    finally:
-        torch.set_num_threads(before)
+    with torch_threads(threads), torch.no_grad():
+        torch_path = x.clone(memory_format=torch.channels_last)
+        with fused_norm.disabled():
+            torch_path = InstanceNorm(inplace=True)(torch_path, relu=relu)
+        fused = x.clone(memory_format=torch.channels_last)
+        assert fused_norm.instance_norm_(fused, 1e-5, relu)
     assert fused.is_contiguous(memory_format=torch.channels_last)
     torch.testing.assert_close(fused.double(), reference(x, relu), atol=1e-6, rtol=0)
     torch.testing.assert_close(fused, torch_path, atol=2e-6, rtol=0)

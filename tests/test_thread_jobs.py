@@ -8,6 +8,7 @@ import threading
 import numpy as np
 import pytest
 import torch
+from conftest import torch_threads
 
 from giftcli.features.detectors import DoGDetector
 from giftcli.model.descriptor_models import build_model
@@ -19,10 +20,8 @@ CPU = torch.device("cpu")
 
 @pytest.fixture
 def two_threads():
-    before = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(before)
+    with torch_threads(2):
+        yield
 
 
 def test_results_come_back_in_order_and_the_thread_count_is_restored(two_threads) -> None:
@@ -78,8 +77,6 @@ def test_descriptors_match_a_one_thread_run(name, texture, two_threads) -> None:
 
 
 def test_in_order_runs_the_jobs_in_the_calling_thread(two_threads) -> None:
-    import threading
-
     with in_order():
         ran_in = map_jobs(lambda _: threading.get_ident(), [1, 2, 3], CPU)
         assert job_slots(CPU) == 1

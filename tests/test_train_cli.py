@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-from conftest import make_texture
+from conftest import make_texture, torch_threads
 
 from giftcli.cli import cli
 from giftcli.model.weights import load_model, sha256_file
@@ -135,12 +135,8 @@ def test_stage2_from_a_stage1_file_keeps_that_extractor_and_records_its_hash(
 @pytest.fixture
 def threads(request):
     """Run the test (and its subprocesses) with ``request.param`` intra-op threads."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(request.param)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("OMP_NUM_THREADS", str(request.param))
+    with torch_threads(request.param):
         yield request.param
-    torch.set_num_threads(before)
 
 
 @pytest.mark.parametrize(
