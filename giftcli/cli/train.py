@@ -222,9 +222,11 @@ def train(
         ),
     )
     try:
-        config.model_settings()
+        settings = config.model_settings()
     except ValueError as e:  # window options for a model without detector windows
         usage_error(f"--model {model}: {e}")
+    if stage1_from is not None and settings.pretrained_backbone:
+        usage_error(f"--model {model}: its backbone is pretrained: --stage1-from does not apply")
     trainer = Trainer(
         config,
         [image_dir / n for n in names],

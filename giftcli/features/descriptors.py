@@ -2,9 +2,11 @@
 
 ``gift`` and ``gift-r`` are the GIFT networks, ``gift-dw`` GIFT with its group windows
 placed by each keypoint's detected scale and orientation, ``gift-s`` the same weights
-with the scale window alone (upright), ``vcnn`` the paper's
-vanilla-CNN baseline and ``sift`` OpenCV's SIFT computed at the detector's keypoints
-(with their DoG scale and orientation). Every descriptor is float32 and L2-normalised;
+with the scale window alone (upright), ``gift-xf`` / ``gift-xf-s`` the same group
+machinery on XFeat's pretrained descriptor map, ``vcnn`` the paper's vanilla-CNN
+baseline, ``xfeat`` XFeat's own descriptors (upright, read at the keypoints) and
+``sift`` OpenCV's SIFT computed at the detector's keypoints (with their DoG scale and
+orientation). Every descriptor is float32 and L2-normalised;
 learned ones compute in the precision they were built with (giftcli/model/precision.py).
 """
 
@@ -21,16 +23,35 @@ from ..io.images import to_gray
 from ..model.descriptor_models import GIFTModel, VCNNModel
 from ..model.networks import l2_normalize
 from ..model.precision import DTYPES, resolve_precision
-from ..model.weights import ARCHITECTURES, READINGS, WeightsError, load_model
+from ..model.weights import (
+    ARCHITECTURES,
+    READINGS,
+    XFEAT,
+    WeightsError,
+    load_model,
+    load_xfeat_net,
+)
+from ..model.xfeat import XFeatNet, sample_descriptors, xfeat_input
 from ..runtime.devices import resolve_device
 from ..types import Keypoints
 
 logger = logging.getLogger("giftcli")
 
-DESCRIPTORS = ("gift", "gift-dw", "gift-s", "gift-r", "vcnn", "sift")
+DESCRIPTORS = (
+    "gift",
+    "gift-dw",
+    "gift-s",
+    "gift-xf",
+    "gift-xf-s",
+    "gift-r",
+    "vcnn",
+    "xfeat",
+    "sift",
+)
 """The descriptors by name (``--descriptor``), in table order: every learned
-architecture of :data:`giftcli.model.weights.ARCHITECTURES`, ``gift-s`` (``gift-dw``'s
-weights read upright, :data:`giftcli.model.weights.READINGS`), and SIFT."""
+architecture of :data:`giftcli.model.weights.ARCHITECTURES`, the upright readings
+(``gift-s``, ``gift-xf-s``: :data:`giftcli.model.weights.READINGS`), and the peers
+XFeat and SIFT."""
 
 
 def as_keypoints(keypoints: Keypoints | np.ndarray) -> Keypoints:
@@ -92,12 +113,49 @@ class SIFTDescriptor:
         return l2_normalize(torch.from_numpy(desc.astype(np.float32))).numpy()
 
 
+class XFeatDescriptor:
+    """XFeat's published descriptors (upright, 64-d) read at given keypoints.
+
+    Its descriptor map of the image resized to a multiple of 32 px, sampled as XFeat
+    samples it (:func:`giftcli.model.xfeat.sample_descriptors`); keypoint sizes and
+    angles are not used.
+    """
+
+    name = XFEAT
+    dim = 64
+    precision = "fp32"
+    uses_orientation = False
+
+    def __init__(self, net: XFeatNet, sha256: str) -> None:
+        self.net = net
+        self.sha256 = sha256
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.net.parameters()).device
+
+    @torch.no_grad()
+    def describe(self, image: np.ndarray, keypoints: Keypoints | np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 RGB image + keypoints (or (N, 2) positions) -> (N, 64) float32."""
+        keypoints = as_keypoints(keypoints)
+        if len(keypoints) == 0:
+            return np.zeros((0, self.dim), np.float32)
+        resized, rx, ry = xfeat_input(image, self.device)
+        fmap = self.net.descriptor_map(self.net.normalize_input(resized))
+        xy = torch.from_numpy(keypoints.xy).to(self.device) / torch.tensor([rx, ry])
+        return sample_descriptors(fmap, xy.float()).cpu().numpy().astype(np.float32)
+
+
+AnyDescriptor = LearnedDescriptor | XFeatDescriptor | SIFTDescriptor
+"""What :func:`load_descriptor` builds."""
+
+
 def load_descriptor(
     name: str = "gift",
     device: torch.device | str = "auto",
     weights: Path | None = None,
     precision: str = "auto",
-) -> LearnedDescriptor | SIFTDescriptor:
+) -> AnyDescriptor:
     """Build a descriptor by registry name; learned ones load from the weights manifest.
 
     Args:
@@ -110,19 +168,22 @@ def load_descriptor(
         ValueError: an unknown name.
         WeightsError: the weights are missing or do not fit.
     """
-    if name not in DESCRIPTORS or (name != "sift" and name not in {*ARCHITECTURES, *READINGS}):
+    peers = ("sift", XFEAT)
+    if name not in DESCRIPTORS or (name not in peers and name not in {*ARCHITECTURES, *READINGS}):
         raise ValueError(f"unknown descriptor {name!r}; choose from {list(DESCRIPTORS)}")
     device = resolve_device(device) if isinstance(device, str) else device
     precision = resolve_precision(precision, device)
     if name == "sift":
         return SIFTDescriptor()
+    if name == XFEAT:
+        return XFeatDescriptor(*load_xfeat_net(device, weights))
     model, digest = load_model(name, device, weights)
     return LearnedDescriptor(name, model, digest, precision)
 
 
 def load_descriptors(
     names: list[str], device: torch.device | str, weights: Path | None, precision: str = "auto"
-) -> tuple[list[LearnedDescriptor | SIFTDescriptor], dict[str, str]]:
+) -> tuple[list[AnyDescriptor], dict[str, str]]:
     """Build the named descriptors; those whose weights cannot be loaded are set aside.
 
     Returns:

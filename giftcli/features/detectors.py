@@ -1,11 +1,14 @@
-"""Keypoint detectors: DoG (OpenCV SIFT's detector) and a regular grid, by registry name."""
+"""Keypoint detectors: DoG (OpenCV SIFT's detector), XFeat's and a regular grid, by name."""
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
+import torch
 
 from ..io.images import to_gray
+from ..model.weights import load_xfeat_net
+from ..model.xfeat import detect_keypoints, keypoint_heatmap, xfeat_input
 from ..types import Keypoints
 
 
@@ -96,14 +99,56 @@ class GridDetector:
         return Keypoints.from_xy(np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2), self.size)
 
 
-DETECTORS = {"dog": DoGDetector, "grid": GridDetector}
+class XFeatDetector:
+    """XFeat's own keypoints (its keypoint and reliability heads, upright, unmeasured).
+
+    As XFeat detects: on the image resized to a multiple of 32 px, 5x5 local maxima of
+    the keypoint probability above ``threshold``, the ``max_keypoints`` best by
+    probability x reliability, mapped back to the image's pixels. Sizes are the
+    placeholder of :meth:`Keypoints.from_xy` (``measured`` is False).
+    """
+
+    name = "xfeat"
+
+    def __init__(self, max_keypoints: int = 4096, threshold: float = 0.05) -> None:
+        self.max_keypoints = max_keypoints
+        self.threshold = threshold
+        self.net, self.sha256 = load_xfeat_net("cpu")
+
+    @classmethod
+    def from_options(cls, max_keypoints: int = 4096, **_: object) -> XFeatDetector:
+        """Build from :func:`make_detector`'s options (those of other detectors ignored)."""
+        return cls(max_keypoints)
+
+    def config(self) -> dict:
+        """Every setting that changes the keypoints (stored as features-file provenance)."""
+        return {
+            "name": self.name,
+            "max_keypoints": self.max_keypoints,
+            "threshold": self.threshold,
+            "weights_sha256": self.sha256,
+        }
+
+    @torch.no_grad()
+    def detect(self, image: np.ndarray) -> Keypoints:
+        """(H, W, 3) uint8 RGB -> keypoints, strongest first."""
+        resized, rx, ry = xfeat_input(image, torch.device("cpu"))
+        _, logits, reliability = self.net(resized)
+        top_k = self.max_keypoints if self.max_keypoints > 0 else logits[0, 0].numel() * 64
+        xy, scores = detect_keypoints(keypoint_heatmap(logits), reliability, top_k, self.threshold)
+        kps = Keypoints.from_xy((xy * torch.tensor([rx, ry])).numpy())
+        kps.scores = scores.numpy().astype(np.float32)
+        return kps
+
+
+DETECTORS = {"dog": DoGDetector, "xfeat": XFeatDetector, "grid": GridDetector}
 """The detectors by name (``--detector``)."""
 
 
-def make_detector(name: str, **options: object) -> DoGDetector | GridDetector:
+def make_detector(name: str, **options: object) -> DoGDetector | XFeatDetector | GridDetector:
     """Build a detector by registry name from the options that apply to it
     (``max_keypoints``, ``contrast_threshold``, ``one_per_location`` for DoG;
-    ``grid_step``, ``grid_size`` for the grid).
+    ``max_keypoints`` for XFeat; ``grid_step``, ``grid_size`` for the grid).
 
     Raises:
         ValueError: an unknown name.

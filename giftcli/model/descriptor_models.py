@@ -1,4 +1,4 @@
-"""Learned descriptor models (GIFT, GIFT-R, VCNN) built from their architecture settings."""
+"""Learned descriptor models (GIFT, GIFT-R, GIFT-XF, VCNN) built from their architectures."""
 
 from __future__ import annotations
 
@@ -13,6 +13,10 @@ from .group_features import compute_group_features, sample_feature_map
 from .group_sampling import GroupGrid
 from .group_windows import GroupWindow, select_windows, usable_depth, window_starts
 from .networks import BilinearGroupEmbedder, VanillaCNN, l2_normalize, normalize_image
+from .xfeat import XFeatBackbone
+
+BACKBONES = ("cnn", "xfeat")
+"""The networks a GIFT model can run on its warps (:attr:`ModelSettings.backbone`)."""
 
 KEYPOINT_CHUNK = 4096
 """Keypoints embedded per group-CNN pass at most: bounds memory for dense keypoint sets
@@ -26,7 +30,10 @@ class ModelSettings:
     ``kind`` is ``"gift"`` (group features + group CNNs + bilinear pooling) or
     ``"vcnn"`` (a plain CNN feature map sampled at the keypoints). ``grid`` is the
     embedder's group grid and ``window`` where it sits in the sampled group
-    (giftcli/model/group_windows.py).
+    (giftcli/model/group_windows.py). ``backbone`` is the network run on every warp:
+    ``"cnn"``, gift's own vanilla CNN (``cnn_channels``, ``cnn_pool_after``, trained by
+    stage 1), or ``"xfeat"``, XFeat's pretrained descriptor map (giftcli/model/xfeat.py),
+    frozen and shipped apart from the group CNNs.
     """
 
     kind: str
@@ -36,6 +43,16 @@ class ModelSettings:
     alpha: int = 8
     beta: int = 16
     window: GroupWindow = GroupWindow()
+    backbone: str = "cnn"
+
+    def __post_init__(self) -> None:
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"unknown backbone {self.backbone!r}; choose from {list(BACKBONES)}")
+
+    @property
+    def pretrained_backbone(self) -> bool:
+        """Whether the warps' network comes pretrained from elsewhere (not trained here)."""
+        return self.backbone != "cnn"
 
     def to_dict(self) -> dict:
         d = {
@@ -46,6 +63,8 @@ class ModelSettings:
         if self.kind == "gift":
             d.update(grid=self.grid.to_dict(), alpha=self.alpha, beta=self.beta)
             d["window"] = self.window.to_dict()
+        if self.backbone != "cnn":  # manifests from before the setting stay as they were
+            d["backbone"] = self.backbone
         return d
 
     @classmethod
@@ -61,6 +80,7 @@ class ModelSettings:
             alpha=int(d.get("alpha", 8)),
             beta=int(d.get("beta", 16)),
             window=GroupWindow.from_dict(d.get("window")),
+            backbone=str(d.get("backbone", "cnn")),
         )
 
 
@@ -71,7 +91,11 @@ class GIFTModel(nn.Module):
         super().__init__()
         self.settings = settings
         self.grid = settings.grid
-        self.extractor = VanillaCNN(settings.cnn_channels, settings.cnn_pool_after)
+        self.extractor = (
+            XFeatBackbone()
+            if settings.backbone == "xfeat"
+            else VanillaCNN(settings.cnn_channels, settings.cnn_pool_after)
+        )
         self.embedder = BilinearGroupEmbedder(
             self.extractor.out_channels,
             settings.alpha,

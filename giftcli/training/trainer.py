@@ -1,11 +1,13 @@
 """The training loop: stage 1 (vanilla CNN, group-aligned loss), stage 2 (group CNNs).
 
-``gift``/``gift-r``: stage 1 trains the extractor on GIFT's 5x5 grid with a triplet
+``gift``/``gift-r``/``gift-dw``: stage 1 trains the extractor on GIFT's 5x5 grid with a triplet
 loss on the raw group features, each element aligned by the pair's local scale and
 rotation offsets; stage 2 freezes it and trains the bilinear group embedder with a
 triplet loss on the 128-d descriptors. ``gift-r`` reuses the stage-1 extractor of
 ``gift`` (``stage1_from``), as the authors share it. ``vcnn`` trains the baseline
-CNN with the descriptor loss for the same total number of steps.
+CNN with the descriptor loss for the same total number of steps. ``gift-xf`` has no
+stage 1: its backbone is XFeat's pretrained network, frozen, and stage 2 trains its
+group CNNs.
 
 Every run is seeded (sample k of a stage draws from ``rng([seed, stage, k])``), so a
 resumed run continues exactly; checkpoints keep model, optimiser, step and the best
@@ -26,7 +28,13 @@ import torch
 from ..model.descriptor_models import ModelSettings, VCNNModel, build_model, describe_with_cnn
 from ..model.group_sampling import GIFT_GRID
 from ..model.precision import DTYPES
-from ..model.weights import ARCHITECTURES, register_weights, save_torch_atomic, sha256_file
+from ..model.weights import (
+    ARCHITECTURES,
+    load_xfeat_state,
+    register_weights,
+    save_torch_atomic,
+    sha256_file,
+)
 from ..runtime.atomic import atomic_write_text
 from ..runtime.progress import progress_bar
 from .loss_terms import stage1_terms, stage2_terms, vcnn_terms
@@ -128,6 +136,8 @@ class Trainer:
         if config.model not in ARCHITECTURES:
             raise ValueError(f"unknown model {config.model!r}; choose from {sorted(ARCHITECTURES)}")
         self.settings = config.model_settings()  # before the run folder: bad window settings
+        if stage1_from is not None and self.settings.pretrained_backbone:
+            raise ValueError("its backbone is pretrained (XFeat): it has no stage 1 to take")
         self.config = config
         self.image_paths = [Path(p) for p in image_paths]
         self.run_dir = Path(run_dir)
@@ -302,7 +312,11 @@ class Trainer:
             )
             self._finish_stage("vcnn", model)
         else:
-            if self.stage1_from is not None:
+            if self.settings.pretrained_backbone:
+                state, digest = load_xfeat_state()
+                model.extractor.net.load_state_dict(state, strict=True)
+                logger.info("stage 1: none, the pretrained XFeat backbone (sha256 %s)", digest)
+            elif self.stage1_from is not None:
                 state = torch.load(self.stage1_from, map_location="cpu", weights_only=True)
                 model.extractor.load_state_dict(state["model"])
                 logger.info("stage 1: extractor taken from %s", self.stage1_from)
