@@ -2,8 +2,8 @@
 
 Builds the four synthetic splits (illum, view, es, and er over the full circle) from the images in
 benchmarks/validation_images.txt (cached under results/validation/), runs PCK with DoG
-keypoints (1024 per image) shared by every descriptor (default: gift-dw, gift, gift-r,
-vcnn, sift; ``--descriptors`` and ``--weights`` for others), prints the
+keypoints (1024 per image) shared by every descriptor (default: every shipped descriptor,
+the XFeat and SIFT peers included; ``--descriptors`` and ``--weights`` for others), prints the
 markdown table and writes results/quality.{md,json}; then the two posed scenes ``zoom``
 and ``rolled`` (benchmarks/posed_scenes.py) through ``gift pose-eval``'s code
 (consecutive pairs, same DoG keypoints for every descriptor; results/scenes/); then the
@@ -40,7 +40,7 @@ from giftcli.io.images import ImageError, list_images, read_image
 from giftcli.runtime.atomic import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
-DESCRIPTORS = "gift-dw,gift-s,gift,gift-r,vcnn,sift"
+DESCRIPTORS = "gift-xf,gift-xf-s,gift-dw,gift-s,gift,gift-r,vcnn,xfeat,sift"
 MAX_KEYPOINTS = 1024
 SCENE_ROWS = (
     ("failed pairs", "num_failed", "{:.0f}"),

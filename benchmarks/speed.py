@@ -7,11 +7,13 @@ of plain PyTorch modules: ``nn.InstanceNorm2d``, default NCHW layout), the group
 the whole describe step of gift (fp32, bf16) and of gift-dw (detector windows: 11 half-octave
 scales x 8 rotations; fp32, bf16), each fp32 one also with its passes in order instead of side
 by side in threads (giftcli/runtime/thread_jobs.py) and with PyTorch's InstanceNorm ops
-instead of the fused native kernel (giftcli/model/fused_norm.py), OpenCV SIFT, and the machine's
+instead of the fused native kernel (giftcli/model/fused_norm.py), gift-xf (the same group on
+XFeat's backbone, and its upright reading gift-xf-s), XFeat alone (its descriptors at the
+keypoints, and its own detect + describe), OpenCV SIFT, and the machine's
 float32 matmul rate. The CNN's FLOPs are counted from its layer shapes. Weights are
-seeded random ones: speed does not depend on them. Then the folder throughput: whole
-``gift extract`` processes (start-up included) over ``--folder-images`` 480x360 photos
-from data/ for gift fp32, gift bf16 and sift.
+seeded random ones (XFeat's are the published ones): speed does not depend on them.
+Then the folder throughput: whole ``gift extract`` processes (start-up included) over
+``--folder-images`` 480x360 photos from data/ for gift fp32, gift bf16 and sift.
 
 Timings are wall-clock on a possibly shared machine: the load average is printed with
 them. docs/performance.md records a run.
@@ -34,13 +36,15 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import torch
 from torch import nn
 
-from giftcli.features.detectors import DoGDetector
+from giftcli.features.descriptors import XFeatDescriptor
+from giftcli.features.detectors import DoGDetector, XFeatDetector
 from giftcli.io.images import read_image, to_gray
 from giftcli.model import fused_norm
 from giftcli.model.descriptor_models import build_model
@@ -48,7 +52,7 @@ from giftcli.model.group_features import group_features_from_warps, sample_featu
 from giftcli.model.group_sampling import GIFT_GRID, GroupWarps, warp_group
 from giftcli.model.networks import InstanceNorm, VanillaCNN, l2_normalize, normalize_image
 from giftcli.model.precision import cpu_has_native_bf16
-from giftcli.model.weights import ARCHITECTURES
+from giftcli.model.weights import ARCHITECTURES, load_xfeat_net, load_xfeat_state
 from giftcli.runtime.thread_jobs import in_order
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -192,6 +196,16 @@ def main() -> None:
     torch.manual_seed(0)
     model = build_model(ARCHITECTURES["gift"]).eval()
     windowed = build_model(ARCHITECTURES["gift-dw"]).eval()
+    on_xfeat = build_model(ARCHITECTURES["gift-xf"])
+    on_xfeat.extractor.net.load_state_dict(load_xfeat_state()[0])
+    on_xfeat.eval()
+    upright_xfeat = build_model(
+        replace(on_xfeat.settings, window=replace(on_xfeat.settings.window, mode="scale"))
+    )
+    upright_xfeat.load_state_dict(on_xfeat.state_dict())
+    upright_xfeat.eval()
+    xfeat = XFeatDescriptor(*load_xfeat_net())
+    xfeat_detector = XFeatDetector(max_keypoints=NUM_KEYPOINTS)
     cnn = model.extractor
     bf16 = torch.bfloat16
     warps = warp_group(image, keypoints, GIFT_GRID)
@@ -246,6 +260,18 @@ def main() -> None:
                 lambda: windowed.describe(image, dog.xy, dog.sizes, dog.angles, dtype=bf16),
                 args.repeats,
             ),
+            "gift-xf describe (11x8 group, XFeat), fp32": timed(
+                lambda: on_xfeat.describe(image, dog.xy, dog.sizes, dog.angles), args.repeats
+            ),
+            "gift-xf-s describe (11x5 group), fp32": timed(
+                lambda: upright_xfeat.describe(image, dog.xy, dog.sizes, dog.angles), args.repeats
+            ),
+            "xfeat describe (at the DoG keypoints)": timed(
+                lambda: xfeat.describe(image, dog), args.repeats
+            ),
+            "xfeat detect + describe (its keypoints)": timed(
+                lambda: xfeat.describe(image, xfeat_detector.detect(image)), args.repeats
+            ),
         }
     sift = cv2.SIFT_create(nfeatures=NUM_KEYPOINTS)
     gray = to_gray(image)
@@ -284,6 +310,12 @@ def main() -> None:
     print(
         f"bf16 describe: {1e3 * bf16_total:.0f} ms = {bf16_total / fp32_total:.2f} of fp32 "
         "(bars: AMX <= 0.33 and <= 150 ms; AVX-512-BF16 only <= 0.67)"
+    )
+    dw_total = rows["gift-dw describe (11x8 group), fp32"][0]
+    xf_total = rows["gift-xf describe (11x8 group, XFeat), fp32"][0]
+    print(
+        f"gift-xf describe: {1e3 * xf_total:.0f} ms = {xf_total / dw_total:.2f} of gift-dw's "
+        "(bar: <= 0.5)"
     )
     for label, rate in throughput.items():
         print(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import sqlite3
 import zlib
@@ -14,7 +15,15 @@ import pytest
 import torch
 
 from giftcli.model.descriptor_models import build_model
-from giftcli.model.weights import ARCHITECTURES, WEIGHTS_ENV, register_weights
+from giftcli.model.weights import (
+    ARCHITECTURES,
+    WEIGHTS_ENV,
+    XFEAT,
+    read_manifest,
+    register_weights,
+)
+
+SHIPPED_WEIGHTS = Path(__file__).parents[1] / "weights"
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -186,7 +195,8 @@ def write_bad_images(folder: Path) -> dict[str, str]:
 
 @pytest.fixture(scope="session")
 def random_weights_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A weights folder with seeded random gift, gift-r and vcnn models in its manifest."""
+    """A weights folder with seeded random models of every architecture in its manifest,
+    and XFeat's published weights (gift-xf's backbone, the xfeat peer) linked in."""
     directory = tmp_path_factory.mktemp("weights")
     for i, name in enumerate(ARCHITECTURES):
         torch.manual_seed(i)
@@ -196,6 +206,10 @@ def random_weights_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
             directory / f"{name}.pt",
             {"note": "seeded random weights for tests"},
         )
+    entry = read_manifest(SHIPPED_WEIGHTS)[XFEAT]
+    (directory / entry["file"]).symlink_to(SHIPPED_WEIGHTS / entry["file"])
+    manifest = {**read_manifest(directory), XFEAT: entry}
+    (directory / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True))
     return directory
 
 

@@ -285,17 +285,34 @@ def test_an_image_that_fails_its_task_every_time_is_reported_alone(
 def test_workers_check_the_weights_they_are_sent(random_weights_dir):
     descriptor = load_descriptor("gift", "cpu", random_weights_dir, "fp32")
     plugin = DescriptorPlugin.of(descriptor, "cpu", random_weights_dir)
-    assert plugin.weights == (random_weights_dir / "gift.pt").read_bytes()
+    entry, data = plugin.files["gift"]
+    assert data == (random_weights_dir / "gift.pt").read_bytes()
+    assert entry == read_manifest(random_weights_dir)["gift"]
     assert plugin.descriptor().sha256 == descriptor.sha256
-    entry = read_manifest(random_weights_dir)["gift"]
-    corrupt = bytearray(plugin.weights)
+    corrupt = bytearray(data)
     corrupt[-1] ^= 1
-    bad = DescriptorPlugin("gift", "cpu", "fp32", descriptor.sha256, entry, bytes(corrupt))
+    files = {"gift": (entry, bytes(corrupt))}
+    bad = DescriptorPlugin("gift", "cpu", "fp32", descriptor.sha256, files)
     with pytest.raises(WeightsError, match="does not match the manifest"):
         bad.descriptor()
-    other = DescriptorPlugin("gift", "cpu", "fp32", "0" * 64, entry, plugin.weights)
+    other = DescriptorPlugin("gift", "cpu", "fp32", "0" * 64, plugin.files)
     with pytest.raises(WeightsError, match="not the driver's"):
         other.descriptor()
+
+
+@pytest.mark.parametrize(
+    ("name", "sent"),
+    [("gift-s", ["gift-dw"]), ("gift-xf-s", ["gift-xf", "xfeat"]), ("xfeat", ["xfeat"])],
+)
+def test_workers_get_every_file_a_descriptor_loads(random_weights_dir, name, sent):
+    """A reading (``gift-s``) is sent its model's file, ``gift-xf`` XFeat's as well."""
+    descriptor = load_descriptor(name, "cpu", random_weights_dir, "fp32")
+    plugin = DescriptorPlugin.of(descriptor, "cpu", random_weights_dir)
+    assert sorted(plugin.files) == sent
+    on_worker = plugin.descriptor()
+    assert on_worker.name == name and on_worker.sha256 == descriptor.sha256
+    image, xy = make_texture(64, 96), np.array([[30.0, 40.0], [70.0, 20.0]])
+    np.testing.assert_array_equal(on_worker.describe(image, xy), descriptor.describe(image, xy))
 
 
 def test_shards_keep_their_names_when_some_items_are_done():

@@ -46,7 +46,7 @@ descriptor_option = click.option(
     "descriptor_names",
     type=descriptor_choice,
     multiple=True,
-    default=("gift-dw", "gift", "sift"),
+    default=("gift-dw", "gift", "xfeat", "sift"),
     show_default=True,
     help="repeat to compare several at the same keypoints",
 )

@@ -1,6 +1,6 @@
 """The descriptor on every worker, from weights sent once per worker.
 
-:class:`DescriptorPlugin` carries the weights file and its manifest entry (not a path:
+:class:`DescriptorPlugin` carries the weights files and their manifest entries (not a path:
 workers need not see the driver's weights folder). Dask hands it to every worker that
 joins the cluster, restarted ones included; each loads the model through
 :func:`giftcli.features.descriptors.load_descriptor`, which checks the file's sha256 against the
@@ -15,6 +15,7 @@ about 1.25x slower with it: docs/performance.md).
 from __future__ import annotations
 
 import ctypes
+import hashlib
 import json
 import logging
 import os
@@ -24,8 +25,20 @@ from pathlib import Path
 from distributed import WorkerPlugin, get_worker
 
 from .. import __version__
-from ..features.descriptors import LearnedDescriptor, SIFTDescriptor, load_descriptor
-from ..model.weights import WeightsError, read_manifest, sha256_file, weights_dir
+from ..features.descriptors import (
+    AnyDescriptor,
+    LearnedDescriptor,
+    XFeatDescriptor,
+    load_descriptor,
+)
+from ..model.weights import (
+    READINGS,
+    XFEAT,
+    WeightsError,
+    backbone_dir,
+    read_manifest,
+    weights_dir,
+)
 from .engine import ClusterError
 
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
@@ -58,39 +71,40 @@ class DescriptorPlugin(WorkerPlugin):
         device: str,
         precision: str,
         sha256: str,
-        entry: dict | None = None,
-        weights: bytes | None = None,
+        files: dict[str, tuple[dict, bytes]] | None = None,
     ) -> None:
         self.name, self.device, self.precision, self.sha256 = name, device, precision, sha256
-        self.entry, self.weights = entry, weights
+        self.files = files or {}
         self.gift_version = __version__
-        self._descriptor: LearnedDescriptor | SIFTDescriptor | None = None
+        self._descriptor: AnyDescriptor | None = None
 
     @classmethod
-    def of(
-        cls, descriptor: LearnedDescriptor | SIFTDescriptor, device: str, weights: Path | None
-    ) -> DescriptorPlugin:
+    def of(cls, descriptor: AnyDescriptor, device: str, weights: Path | None) -> DescriptorPlugin:
         """The plugin for a descriptor the driver built from the folder ``weights``
-        (default: :func:`giftcli.model.weights.weights_dir`).
+        (default: :func:`giftcli.model.weights.weights_dir`), with every weights file
+        it loads: a learned model's own, and XFeat's for ``gift-xf``, ``gift-xf-s`` and
+        ``xfeat``.
 
         Raises:
             WeightsError: the weights file changed since the driver loaded it.
         """
-        if not isinstance(descriptor, LearnedDescriptor):
-            return cls(descriptor.name, device, descriptor.precision, descriptor.sha256)
         directory = weights or weights_dir()
-        entry = read_manifest(directory)[descriptor.name]
-        path = directory / entry["file"]
-        if sha256_file(path) != descriptor.sha256:
+        needed: dict[str, Path] = {}
+        if isinstance(descriptor, LearnedDescriptor):
+            needed[READINGS.get(descriptor.name, (descriptor.name,))[0]] = directory
+            if descriptor.model.settings.pretrained_backbone:
+                needed[XFEAT] = backbone_dir(directory)
+        elif isinstance(descriptor, XFeatDescriptor):
+            needed[XFEAT] = directory
+        files = {}
+        for name, folder in needed.items():
+            entry = read_manifest(folder)[name]
+            files[name] = (entry, (folder / entry["file"]).read_bytes())
+        own = files.get(READINGS.get(descriptor.name, (descriptor.name,))[0])
+        if own is not None and hashlib.sha256(own[1]).hexdigest() != descriptor.sha256:
+            path = directory / own[0]["file"]
             raise WeightsError(f"{path}: changed since it was loaded; run the command again")
-        return cls(
-            descriptor.name,
-            device,
-            descriptor.precision,
-            descriptor.sha256,
-            entry,
-            path.read_bytes(),
-        )
+        return cls(descriptor.name, device, descriptor.precision, descriptor.sha256, files)
 
     def setup(self, worker=None) -> None:
         # What the tasks log, the driver reports from the shard records: not twice.
@@ -98,7 +112,7 @@ class DescriptorPlugin(WorkerPlugin):
         adaptive_malloc()
         self.descriptor()
 
-    def descriptor(self) -> LearnedDescriptor | SIFTDescriptor:
+    def descriptor(self) -> AnyDescriptor:
         """The descriptor, built on the first call.
 
         Raises:
@@ -114,10 +128,12 @@ class DescriptorPlugin(WorkerPlugin):
             )
         with tempfile.TemporaryDirectory(prefix="gift-weights-") as folder:
             directory = None
-            if self.entry is not None:
+            if self.files:
                 directory = Path(folder)
-                (directory / "manifest.json").write_text(json.dumps({self.name: self.entry}))
-                (directory / self.entry["file"]).write_bytes(self.weights)
+                manifest = {name: entry for name, (entry, _) in self.files.items()}
+                (directory / "manifest.json").write_text(json.dumps(manifest))
+                for entry, data in self.files.values():
+                    (directory / entry["file"]).write_bytes(data)
             descriptor = load_descriptor(self.name, self.device, directory, self.precision)
         if descriptor.sha256 != self.sha256:
             raise WeightsError(
@@ -128,6 +144,6 @@ class DescriptorPlugin(WorkerPlugin):
         return descriptor
 
 
-def worker_descriptor() -> LearnedDescriptor | SIFTDescriptor:
+def worker_descriptor() -> AnyDescriptor:
     """The descriptor of the worker this task runs on."""
     return get_worker().plugins[DescriptorPlugin.NAME].descriptor()

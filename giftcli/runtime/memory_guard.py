@@ -26,7 +26,10 @@ BYTES_PER_MEGAPIXEL = {
     "gift-dw": 3.1e9,
     "gift-s": 1.8e9,
     "gift-r": 3.2e9,
+    "gift-xf": 1.3e9,
+    "gift-xf-s": 1.0e9,
     "vcnn": 0.5e9,
+    "xfeat": 0.25e9,
     "sift": 0.25e9,
 }
 """Peak memory per megapixel described, by descriptor (DoG detection included)."""
@@ -36,7 +39,10 @@ BYTES_PER_KEYPOINT = {
     "gift-dw": 3000,
     "gift-s": 3000,
     "gift-r": 3000,
+    "gift-xf": 3000,
+    "gift-xf-s": 3000,
     "vcnn": 500,
+    "xfeat": 500,
     "sift": 2000,
 }
 """Peak memory per keypoint described, by descriptor."""
