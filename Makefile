@@ -66,7 +66,7 @@ bench: install data
 	$(BIN)/python benchmarks/cluster.py
 
 clean:
-	rm -rf $(VENV) results build dist
+	rm -rf $(VENV) results build dist weights/xfeat.pt
 
 # Training/validation images: Debian's wallpaper and photo packages, unpacked into data/
 # (ignored), one stamp per package so that adding a package fetches only that one.

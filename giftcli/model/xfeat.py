@@ -38,7 +38,11 @@ DIM = 64
 
 
 class BasicLayer(nn.Module):
-    """Conv (no bias) -> BatchNorm (no affine, running statistics) -> ReLU."""
+    """Conv (no bias) -> BatchNorm (no affine, running statistics) -> ReLU.
+
+    For inference (eval mode, no autograd) the BatchNorm is folded into the convolution:
+    ``(W x - mean) / std = (W / std) x - mean / std``, one pass less over the map.
+    """
 
     def __init__(
         self, cin: int, cout: int, kernel: int = 3, stride: int = 1, padding: int = 1
@@ -51,7 +55,13 @@ class BasicLayer(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.layer(x)
+        if self.training or torch.is_grad_enabled():
+            return self.layer(x)
+        conv, norm = self.layer[0], self.layer[1]
+        rstd = (norm.running_var + norm.eps).rsqrt()
+        weight = conv.weight * rstd[:, None, None, None]
+        out = F.conv2d(x, weight, -norm.running_mean * rstd, conv.stride, conv.padding)
+        return out.relu_()
 
 
 def _mlp_block(cin: int, cout: int) -> list[nn.Module]:
