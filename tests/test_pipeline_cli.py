@@ -1,11 +1,15 @@
-"""The pipeline commands end to end on the rendered posed scene, and their one-line
-failures on bad input (non-zero exit, nothing already written lost)."""
+"""The pipeline commands end to end on the rendered posed scene, the defaults their help
+documents (the ones each run uses), and their one-line failures on bad input (non-zero
+exit, nothing already written lost)."""
 
 from __future__ import annotations
 
 import json
+import re
 import shutil
+from pathlib import Path
 
+import click
 import cv2
 import pycolmap
 import pytest
@@ -13,10 +17,15 @@ from click.testing import CliRunner
 from conftest import has_only_colmap3_tables
 
 from giftcli.cli import cli
+from giftcli.features.presets import DEFAULT_PRESET, DEFAULT_SETTINGS, PRESETS
 from giftcli.io.hdf5 import read_matches
 from giftcli.io.staged_h5 import read_attrs
 
-COMMANDS = ["pairs", "match", "import-colmap", "reconstruct", "pose-eval", "viz"]
+COMMANDS = [
+    "extract", "pairs", "match", "import-colmap", "reconstruct", "pose-eval", "viz", "train",
+    "bench",
+]  # fmt: skip
+PAIR_SET = Path(__file__).parent / "data"  # one pair folder: rot90
 
 
 def gift(*args: str, ok: bool = True, usage: bool = False):
@@ -31,9 +40,74 @@ def gift(*args: str, ok: bool = True, usage: bool = False):
     return result
 
 
+def documented_default(command: str, option: str) -> str:
+    """The default that ``gift COMMAND --help`` prints for ``option`` (``bench pck``: a
+    subcommand), as ``[default: X]`` or ``(default: X)``."""
+    cmd: click.Command = cli
+    for name in command.split():
+        cmd = cmd.commands[name]
+    param = next(p for p in cmd.params if option in p.opts)
+    record = param.get_help_record(click.Context(cmd))
+    found = re.search(r"default: ([^\];)]+)", record[1])
+    assert found, f"gift {command} {option}: no default in its help: {record[1]!r}"
+    return found.group(1)
+
+
 @pytest.mark.parametrize("command", COMMANDS)
 def test_help(command):
-    assert "Usage: gift " + command in gift(command, "--help").output
+    text = gift(command, "--help").output
+    assert "Usage: gift " + command in text
+    for param in cli.commands[command].params:  # every option is documented
+        assert not isinstance(param, click.Option) or param.opts[-1] in text, param.opts
+
+
+def test_every_default_is_the_presets_default():
+    """One source of truth: each command's documented default descriptor (and the
+    settings extract and pose-eval share) is :data:`DEFAULT_SETTINGS`."""
+    assert PRESETS[DEFAULT_PRESET] == DEFAULT_SETTINGS
+    assert documented_default("extract", "--preset") == DEFAULT_PRESET
+    for command in ("extract", "pose-eval", "train"):
+        descriptor = "--model" if command == "train" else "--descriptor"
+        assert documented_default(command, descriptor) == DEFAULT_SETTINGS.descriptor, command
+    for command in ("extract", "pose-eval"):
+        assert documented_default(command, "--detector") == DEFAULT_SETTINGS.detector
+        assert documented_default(command, "--max-keypoints") == str(DEFAULT_SETTINGS.max_keypoints)
+        assert documented_default(command, "--resize-max") == str(DEFAULT_SETTINGS.resize_max)
+    for command in ("bench pck", "bench sweep"):
+        first = documented_default(command, "--descriptor").split(", ")[0]
+        assert first == DEFAULT_SETTINGS.descriptor, command
+
+
+def test_extract_uses_its_documented_defaults(posed_scene, random_weights_dir, tmp_path):
+    (tmp_path / "one.txt").write_text("view00.png\n")
+    feats = tmp_path / "f.h5"
+    gift("extract", posed_scene / "images", "-o", feats, "--weights", random_weights_dir,
+         "--image-list", tmp_path / "one.txt", "-q")  # fmt: skip
+    attrs = read_attrs(feats)
+    assert attrs["descriptor"] == documented_default("extract", "--descriptor")
+    assert attrs["detector"] == documented_default("extract", "--detector")
+    config = json.loads(attrs["detector_config"])
+    assert str(config["max_keypoints"]) == documented_default("extract", "--max-keypoints")
+    assert str(attrs["resize_max"]) == documented_default("extract", "--resize-max")
+
+
+def test_bench_uses_its_documented_defaults(random_weights_dir, tmp_path):
+    out = tmp_path / "pck.json"
+    gift("bench", "pck", PAIR_SET, "--weights", random_weights_dir, "--json", out, "-q")
+    doc = json.loads(out.read_text())
+    assert ", ".join(doc["summary"]) == documented_default("bench pck", "--descriptor")
+
+
+def test_train_uses_its_documented_defaults(posed_scene, tmp_path):
+    out, run = tmp_path / "w" / "model.pt", tmp_path / "run"
+    gift("train", posed_scene / "images", "-o", out, "--run-dir", run, "--stage1-steps", "1",
+         "--stage2-steps", "1", "--width", "96", "--height", "72", "--num-points", "16",
+         "--batch-size", "1", "-q")  # fmt: skip
+    manifest = json.loads((out.parent / "manifest.json").read_text())
+    assert list(manifest) == [documented_default("train", "--model")]
+    sizes = re.search(r": ([\d.,]+)$", documented_default("train", "--window-sizes")).group(1)
+    config = json.loads((run / "config.json").read_text())
+    assert config["sample"]["window_sizes"] == [float(v) for v in sizes.split(",")]
 
 
 def test_from_images_to_a_model_and_pose_errors(posed_scene, tmp_path):
@@ -81,12 +155,17 @@ def test_pose_eval_extracts_and_matches_itself(posed_scene, random_weights_dir, 
     out = tmp_path / "pose"
     args = ["pose-eval", posed_scene, "-o", out, "--weights", random_weights_dir,
             "--max-keypoints", "150", "--pairs", "consecutive", "-q"]  # fmt: skip
-    table = gift(*args).output
+    table = gift(*args).output  # no --descriptor: the documented default
     assert "planes" in table
-    assert (out / "features-gift.h5").is_file() and (out / "matches-gift.h5").is_file()
-    assert read_attrs(out / "features-gift.h5")["descriptor"] == "gift"
+    default = documented_default("pose-eval", "--descriptor")
+    features = out / f"features-{default}.h5"
+    assert features.is_file() and (out / f"matches-{default}.h5").is_file()
+    assert read_attrs(features)["descriptor"] == default
+    assert str(read_attrs(features)["resize_max"]) == documented_default(
+        "pose-eval", "--resize-max"
+    )
     doc = json.loads((out / "pose_summary.json").read_text())
-    assert doc["summaries"]["planes"]["num_pairs"] == 4 and doc["settings"]["descriptor"] == "gift"
+    assert doc["summaries"]["planes"]["num_pairs"] == 4 and doc["settings"]["descriptor"] == default
     gift(*args)  # a rerun reuses the features and matches
     other = [a if a != "150" else "100" for a in args]
     result = gift(*other, ok=False)

@@ -8,6 +8,7 @@ import click
 
 from ..data.synthetic_views import ER_MAX_DEG, SPLITS
 from ..evaluation.sweeps import SWEEPS
+from ..features.presets import DEFAULT_SETTINGS
 from .options import (
     descriptor_choice,
     detector_option,
@@ -46,7 +47,7 @@ descriptor_option = click.option(
     "descriptor_names",
     type=descriptor_choice,
     multiple=True,
-    default=("gift-dw", "gift", "sift"),
+    default=tuple(dict.fromkeys((DEFAULT_SETTINGS.descriptor, "gift", "sift"))),
     show_default=True,
     help="repeat to compare several at the same keypoints",
 )

@@ -10,7 +10,7 @@ import click
 if TYPE_CHECKING:
     from ..cluster.engine import ClusterSpec
 
-from ..features.presets import DEFAULT_PRESET, PRESETS, ExtractSettings
+from ..features.presets import DEFAULT_PRESET, DEFAULT_SETTINGS, PRESETS
 from .options import (
     cluster_option,
     colmap_schema_option,
@@ -53,26 +53,26 @@ SETTINGS = ("descriptor", "detector", "max_keypoints", "grid_step", "resize_max"
 )
 @detector_option
 @click.option(
-    "--descriptor", type=descriptor_choice, default=ExtractSettings().descriptor, show_default=True
+    "--descriptor", type=descriptor_choice, default=DEFAULT_SETTINGS.descriptor, show_default=True
 )
 @click.option(
     "--max-keypoints",
     type=click.IntRange(min=1),
-    default=4096,
+    default=DEFAULT_SETTINGS.max_keypoints,
     show_default=True,
     help="DoG: keep the strongest N",
 )
 @click.option(
     "--grid-step",
     type=click.IntRange(min=1),
-    default=8,
+    default=DEFAULT_SETTINGS.grid_step,
     show_default=True,
     help="grid detector spacing in px",
 )
 @click.option(
     "--resize-max",
     type=click.IntRange(min=0),
-    default=640,
+    default=DEFAULT_SETTINGS.resize_max,
     show_default=True,
     help="work on images downscaled to this longer side (0: full size); "
     "keypoints are always in original image coordinates",

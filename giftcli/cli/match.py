@@ -24,7 +24,7 @@ from .options import (
     shard_size_option,
     verify_error_option,
 )
-from .policy import logger, setup_logging, usage_error
+from .policy import fail, logger, setup_logging, usage_error
 
 
 @click.command()
@@ -44,11 +44,14 @@ def pairs(source: Path, output: Path, exhaustive: bool, sequential: int | None, 
     SOURCE is a folder of images, a features file, or a text list of image names
     (one per line; its order is the sequence order for --sequential).
     """
-    from ..matching.pairs import make_pairs
+    from ..matching.pairs import make_pairs, read_image_names
 
     setup_logging(quiet)
     if exhaustive and sequential:
         usage_error("choose one of --exhaustive and --sequential N")
+    names = read_image_names(source)
+    if len(names) < 2:  # an empty pairs file would only fail later, at match
+        fail(f"{source}: only one image ({names[0]}): a pair needs two")
     made = make_pairs(source, output, sequential=sequential)
     count = len({n for pair in made for n in pair})
     logger.info("wrote %d pairs of %d images to %s", len(made), count, output)

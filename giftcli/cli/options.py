@@ -8,6 +8,7 @@ import click
 
 from ..features.descriptors import DESCRIPTORS
 from ..features.detectors import DETECTORS
+from ..features.presets import DEFAULT_SETTINGS
 from ..io.colmap.schema import SCHEMAS
 from ..model.precision import PRECISIONS
 from ..runtime.devices import DEVICE_CHOICES
@@ -45,7 +46,10 @@ colmap_schema_option = click.option(
 )
 descriptor_choice = click.Choice(DESCRIPTORS)
 detector_option = click.option(
-    "--detector", type=click.Choice(sorted(DETECTORS)), default="dog", show_default=True
+    "--detector",
+    type=click.Choice(sorted(DETECTORS)),
+    default=DEFAULT_SETTINGS.detector,
+    show_default=True,
 )
 ratio_option = click.option(
     "--ratio", type=click.FloatRange(0, 1, min_open=True), help="Lowe ratio test (e.g. 0.8)"

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from ..features.presets import DEFAULT_SETTINGS
 from ..sfm.relative_pose import DEFAULT_THRESHOLD_PX, ESTIMATORS
 from .options import (
     colmap_logging,
@@ -54,13 +55,19 @@ from .policy import logger, setup_logging, usage_error
 @click.option(
     "--descriptor",
     type=descriptor_choice,
-    help="descriptor to extract with (default: gift-dw); with --features, the one they must have",
+    help=f"descriptor to extract with (default: {DEFAULT_SETTINGS.descriptor}); with --features, "
+    "the one they must have",
 )
-@click.option("--max-keypoints", type=click.IntRange(min=1), default=4096, show_default=True)
+@click.option(
+    "--max-keypoints",
+    type=click.IntRange(min=1),
+    default=DEFAULT_SETTINGS.max_keypoints,
+    show_default=True,
+)
 @click.option(
     "--resize-max",
     type=click.IntRange(min=0),
-    default=640,
+    default=DEFAULT_SETTINGS.resize_max,
     show_default=True,
     help="extract on images downscaled to this longer side (0: full size)",
 )
@@ -115,7 +122,10 @@ def pose_eval(
         threshold_px=threshold,
         matcher=MatchConfig(ratio, max_distance),
         extraction=ExtractSettings(
-            descriptor or "gift", detector, max_keypoints, resize_max=resize_max
+            descriptor or DEFAULT_SETTINGS.descriptor,
+            detector,
+            max_keypoints,
+            resize_max=resize_max,
         ),
         weights=weights,
         expected_descriptor=descriptor,

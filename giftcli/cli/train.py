@@ -6,8 +6,10 @@ from pathlib import Path
 
 import click
 
+from ..features.presets import DEFAULT_SETTINGS
 from ..model.weights import ARCHITECTURES
 from ..training.homography_modes import MOTION_MIXES
+from ..training.samples import DOG_SIZES
 from ..training.triplet_loss import MINING_RULES
 from .options import device_option, precision_option, quiet_option
 from .policy import fail, logger, setup_logging, usage_error
@@ -25,7 +27,7 @@ from .policy import fail, logger, setup_logging, usage_error
 @click.option(
     "--model",
     type=click.Choice(sorted(ARCHITECTURES)),
-    default="gift",
+    default=DEFAULT_SETTINGS.descriptor,
     show_default=True,
     help="gift-dw: gift with group windows at the detected scale and orientation",
 )
@@ -138,7 +140,10 @@ from .policy import fail, logger, setup_logging, usage_error
     type=str,
     default=None,
     help="gift-dw: simulated detector diameters in px at evenly spaced quantiles, "
-    "comma-separated (two values: log-uniform) [default: DoG's on the training images]",
+    "comma-separated (two values: log-uniform) [default: a fixed table, DoG's diameters "
+    "at the 1-99 % quantiles measured once on the 111 images of the training pool: "
+    + ",".join(f"{s:g}" for s in DOG_SIZES)
+    + "]",
 )
 @device_option
 @precision_option
@@ -179,7 +184,7 @@ def train(
     from ..io.images import list_images, read_name_list
     from ..model.precision import resolve_precision
     from ..runtime.devices import resolve_device
-    from ..training.samples import DOG_SIZES, SampleConfig
+    from ..training.samples import SampleConfig
     from ..training.trainer import TrainConfig, Trainer
 
     setup_logging(quiet)

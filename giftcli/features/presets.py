@@ -7,9 +7,11 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class ExtractSettings:
-    """How ``gift extract`` makes features (its ``--descriptor``, ``--detector``,
-    ``--max-keypoints``, ``--grid-step`` and ``--resize-max``; defaults as there).
+    """How features are made (``gift extract``'s ``--descriptor``, ``--detector``,
+    ``--max-keypoints``, ``--grid-step`` and ``--resize-max``).
 
+    The field defaults are the product's default settings, :data:`DEFAULT_PRESET`: every
+    command that extracts or evaluates takes its defaults from here.
     ``resize_max`` is the longer side the network sees (0: full size); keypoints are
     always stored in original-image pixels.
     """
@@ -22,7 +24,11 @@ class ExtractSettings:
 
 
 DEFAULT_PRESET = "gift-dw-dog-4k"
-"""``gift extract``'s settings when none are given: ``gift-dw`` on 4096 DoG keypoints."""
+"""The name of the default settings, :class:`ExtractSettings`'s field defaults:
+``gift-dw`` on 4096 DoG keypoints."""
+
+DEFAULT_SETTINGS = ExtractSettings()
+"""The settings every command uses when none are given (``PRESETS[DEFAULT_PRESET]``)."""
 
 PRESETS: dict[str, ExtractSettings] = {
     "gift-dog-4k": ExtractSettings("gift"),
