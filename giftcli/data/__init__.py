@@ -1,1 +1,1 @@
-"""placeholder"""
+"""Image data: the training images, synthetic pairs with known homographies, posed plane scenes."""

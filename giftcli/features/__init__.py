@@ -1,1 +1,1 @@
-"""placeholder"""
+"""Keypoints and descriptors: detectors, descriptors, named settings, folder extraction."""

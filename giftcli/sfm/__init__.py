@@ -1,1 +1,1 @@
-"""placeholder"""
+"""Geometry from matches: two-view relative pose and COLMAP incremental reconstruction."""

@@ -1,1 +1,1 @@
-"""placeholder"""
+"""COLMAP databases: schemas, cameras, feature and match import, geometric verification."""
