@@ -92,6 +92,31 @@ def test_extract_grid_detector(weights_env, image_dir, tmp_path):
     assert read_attrs(out)["weights_sha256"] == ""
 
 
+@pytest.mark.parametrize(
+    ("preset", "options", "expected"),
+    [
+        # the preset's settings, each given option changing its own
+        ("sift-dog-2k", ["--max-keypoints", "30"], ("sift", "dog", 30, 640)),
+        (
+            "gift-dog-4k",
+            ["--descriptor", "sift", "--resize-max", "100"],
+            ("sift", "dog", 4096, 100),
+        ),
+        ("gift-grid-8", ["--descriptor", "sift", "--grid-step", "16"], ("sift", "grid", 16, 640)),
+        # an option given at its default value still wins over the preset's
+        ("gift-grid-8", ["--descriptor", "sift", "--detector", "dog"], ("sift", "dog", 4096, 640)),
+    ],
+)
+def test_preset_with_explicit_options(image_dir, tmp_path, preset, options, expected):
+    out = tmp_path / "feats.h5"
+    result = run(image_dir, "-o", out, "--preset", preset, *options, "-q")
+    assert result.exit_code == 0, result.output
+    attrs = read_attrs(out)
+    config = json.loads(attrs["detector_config"])
+    count = config["grid_step"] if attrs["detector"] == "grid" else config["max_keypoints"]
+    assert (attrs["descriptor"], attrs["detector"], count, attrs["resize_max"]) == expected
+
+
 def test_resize_max_reports_original_coordinates(tmp_path):
     rng = np.random.default_rng(0)
     grid = np.stack(np.meshgrid(np.arange(40, 300, 60.0), np.arange(40, 220, 60.0)), -1)

@@ -7,9 +7,11 @@ from __future__ import annotations
 import errno
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -256,6 +258,78 @@ def test_ctrl_c_keeps_what_is_done_says_so_and_exits_130(weights_env, tmp_path):
     assert len(list_h5_names(out)) == 24
 
 
+def matched_pairs(path: Path) -> dict[tuple[str, str], np.ndarray]:
+    """Every pair of a matches file with its match indices."""
+    with h5py.File(path, "r") as f:
+        return {(n0, n1): f[n0][n1]["matches0"][()] for n0 in f for n1 in f[n0]}
+
+
+def start_match(features: Path, out: Path) -> subprocess.Popen:
+    """``gift match`` as its own process, with SIGINT as a terminal's command has it
+    (a run started in the background of a script inherits it ignored)."""
+    return subprocess.Popen(
+        [*GIFT, "match", str(features), "-o", str(out), "-q"],
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+
+
+@pytest.fixture(scope="module")
+def many_features(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """(features of 40 images, their exhaustive matches made in one uninterrupted run)."""
+    root = tmp_path_factory.mktemp("many")
+    features = sift_features(root / "feats.h5", images(root / "images", 40), 200)
+    straight = root / "straight.h5"
+    assert gift("match", features, "-o", straight, "-q").exit_code == 0
+    return features, straight
+
+
+def test_killed_match_leaves_valid_output_and_resumes_to_the_same_matches(many_features, tmp_path):
+    features, straight = many_features
+    out = tmp_path / "matches.h5"
+    proc = start_match(features, out)
+    try:
+        wait_for(lambda: len(staged(out)) >= 20, proc)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.communicate()
+    assert proc.returncode == -signal.SIGKILL
+    before = matched_pairs(out) if out.exists() else {}  # what commits reached it is whole
+    assert len(before) + len(staged(out)) < 780
+    rerun = gift("match", features, "-o", out)
+    assert rerun.exit_code == 0, rerun.output
+    counts = re.search(r"matched (\d+) pair\(s\).*skipped (\d+) already done", rerun.stderr)
+    assert counts, rerun.stderr
+    matched, skipped = int(counts.group(1)), int(counts.group(2))
+    assert skipped >= max(20, len(before)) and matched + skipped == 780
+    expected, resumed = matched_pairs(straight), matched_pairs(out)
+    assert sorted(resumed) == sorted(expected) and len(resumed) == 780
+    for pair, indices in expected.items():
+        np.testing.assert_array_equal(resumed[pair], indices, err_msg=str(pair))
+    assert litter(out) == []
+
+
+def test_ctrl_c_of_match_keeps_what_is_done_says_so_and_exits_130(many_features, tmp_path):
+    features, _ = many_features
+    out = tmp_path / "matches.h5"
+    proc = start_match(features, out)
+    wait_for(lambda: len(staged(out)) >= 20, proc)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    assert err.splitlines()[-1] == INTERRUPTED
+    saved = re.search(rf"{out}: (\d+) more pair\(s\) saved \((\d+) in all\)", err)
+    assert saved, err
+    count = int(saved.group(2))
+    assert 20 <= count < 780 and len(matched_pairs(out)) == count
+    assert litter(out) == []
+    rerun = gift("match", features, "-o", out)
+    assert rerun.exit_code == 0 and f"skipped {count} already done" in rerun.stderr
+    assert len(matched_pairs(out)) == 780
+
+
 def ctrl_c_in_a_c_call(message: str) -> SystemError:
     """What Ctrl-C inside a C extension's call (numpy reading a file) raises."""
     error = SystemError("<built-in function fromfile> returned a result with an exception set")
@@ -400,14 +474,78 @@ def test_outputs_under_a_file_fail_in_one_line(tmp_path, scene_matches):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["images", "notes"]
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
+def gift_unprivileged(*args) -> tuple[int, str]:
+    """``(exit status, stderr)`` of ``gift ARGS`` run by a user who owns nothing: in this
+    process, or, for root (who writes into any folder), in a forked child that first
+    drops to the unprivileged ``nobody`` (uid and gid 65534)."""
+    if os.geteuid() != 0:
+        result = gift(*args)
+        return result.exit_code, result.stderr
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: report through the pipe, never return into pytest
+        try:
+            os.setgroups([])
+            os.setgid(65534)
+            os.setuid(65534)
+            result = gift(*args)
+            os.write(write, f"{result.exit_code}\n{result.stderr}".encode())
+        finally:
+            os._exit(0)
+    os.close(write)
+    with os.fdopen(read) as pipe:
+        code, _, stderr = pipe.read().partition("\n")
+    os.waitpid(pid, 0)
+    return int(code), stderr
+
+
 def test_a_read_only_folder_fails_in_one_line(tmp_path):
     root = images(tmp_path / "images", 2)
-    locked = tmp_path / "locked"
-    locked.mkdir(mode=0o500)
-    for args in [("-o", locked / "f.h5"), ("--colmap-db", locked / "d.db")]:
-        line = error_line(gift("extract", root, *args, *SIFT))
-        assert line == f"Error: {args[1]}: the folder {locked} is not writable"
+    # the folders on the way must be open to the unprivileged user: not pytest's own
+    base = Path(tempfile.mkdtemp(prefix="gift-read-only-"))
+    try:
+        base.chmod(0o755)
+        locked = base / "locked"
+        locked.mkdir(mode=0o555)
+        for args in [("-o", locked / "f.h5"), ("--colmap-db", locked / "d.db")]:
+            code, stderr = gift_unprivileged("extract", root, *args, *SIFT)
+            assert code == 1, stderr
+            assert stderr.splitlines()[-1] == (
+                f"Error: {args[1]}: the folder {locked} is not writable"
+            )
+        assert list(locked.iterdir()) == []
+    finally:
+        shutil.rmtree(base)
+
+
+def test_pairs_of_a_single_image_fail_at_pairs(tmp_path):
+    root = images(tmp_path / "images", 1)
+    features = sift_features(tmp_path / "feats.h5", root)
+    (tmp_path / "list.txt").write_text("00.png\n")
+    out = tmp_path / "pairs.txt"
+    for source in (root, features, tmp_path / "list.txt"):
+        for mode in ([], ["--sequential", "3"]):
+            line = error_line(gift("pairs", source, "-o", out, *mode))
+            assert line == f"Error: {source}: only one image (00.png): a pair needs two"
+            assert not out.exists()
+
+
+def test_device_cuda_without_a_gpu_fails_in_one_line(tmp_path, monkeypatch, scene_matches):
+    features, _ = scene_matches
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    root = images(tmp_path / "images", 2)
+    out = tmp_path / "out"
+    for args in [
+        ("extract", root, "-o", out / "f.h5", *SIFT),
+        ("match", features, "-o", out / "m.h5", "-q"),
+        ("pose-eval", features.parent, "-o", out / "pose", "--features", features, "-q"),
+        ("bench", "pck", Path(__file__).parent / "data", "--json", out / "b.json", "-q"),
+        ("bench", "sweep", root, "-o", out / "sweep", "-q"),
+        ("train", root, "-o", out / "w.pt", "--run-dir", out / "run", "-q"),
+    ]:
+        line = error_line(gift(*args, "--device", "cuda"))
+        assert line == "Error: --device cuda was asked for, but torch sees no CUDA device", args
+        assert not out.exists() or list(out.rglob("*.*")) == [], args
 
 
 def test_missing_output_folders_are_created_by_every_command(tmp_path, posed_scene, scene_matches):

@@ -220,6 +220,11 @@ def test_bad_input_fails_in_one_line_and_keeps_outputs(posed_scene, scene_matche
     assert "neither all nor consecutive nor a file" in result.output
     result = gift("pose-eval", posed_scene, "-o", tmp_path / "p", "--matches", matches, usage=True)
     assert "--matches needs the --features" in result.output
+    for given in ([], ["--matches", matches]):  # features made with another descriptor
+        result = gift("pose-eval", posed_scene, "-o", tmp_path / "p", "--features", features,
+                      *given, "--descriptor", "gift-dw", ok=False)  # fmt: skip
+        assert f"{features}: holds 'sift' descriptors, expected 'gift-dw'" in result.output
+        assert not list((tmp_path / "p").glob("*.h5")) and not list((tmp_path / "p").glob("*.json"))
     result = gift("viz", "keypoints", posed_scene / "images", features, "nope.png", "-o",
                   tmp_path / "k.png", ok=False)  # fmt: skip
     assert "no features for image 'nope.png'" in result.output
