@@ -26,9 +26,11 @@ from giftcli.model.weights import read_manifest, weights_dir
 
 PAIR = Path(__file__).parent / "data" / "rot90"
 SHIPPED = ("gift", "gift-dw", "gift-r", "vcnn")
-MIN_PRECISION = {"gift-dw": 0.48, "gift-r": 0.5, "gift": 0.25, "vcnn": 0.03}
-"""Each model must reach this precision and ten times the measured chance level (about
-half of what each shipped model measures; the values are in docs/model.md)."""
+MIN_PRECISION = {"gift-dw": 0.92, "gift-r": 0.92, "gift": 0.43, "vcnn": 0.04}
+"""Each model must reach this precision and ten times the measured chance level: a few
+points under what the shipped weights measure (fp32, Intel Xeon Ice Lake: gift-dw 0.966,
+gift-r 0.965, gift 0.471, vcnn 0.062; bf16 within a point of these), so that a
+``gift-dw`` or ``gift-r`` that lost its rotation invariance fails."""
 
 
 def _precision(
@@ -85,10 +87,10 @@ def test_shipped_model_matches_a_90_degree_rotation(name: str) -> None:
 def test_gift_s_reads_the_gift_dw_weights_upright() -> None:
     """``gift-s`` is ``gift-dw``'s file with the scale window alone: the same sha256, no
     orientation read, and better than the fixed windows of ``gift`` under a 2x zoom
-    (measured: 0.52 against 0.34)."""
+    (measured as above: 0.521 against 0.342; bf16: 0.510 against 0.347)."""
     upright, dw = load_descriptor("gift-s", "cpu"), load_descriptor("gift-dw", "cpu")
     assert upright.sha256 == dw.sha256
     assert upright.model.settings.window.mode == "scale" and not upright.uses_orientation
     precision, chance = zoom_scores("gift-s")
-    assert precision >= 0.4 and precision >= 10 * chance, f"{precision:.3f} vs {chance:.4f}"
-    assert precision > zoom_scores("gift")[0] + 0.1
+    assert precision >= 0.47 and precision >= 10 * chance, f"{precision:.3f} vs {chance:.4f}"
+    assert precision > zoom_scores("gift")[0] + 0.12
