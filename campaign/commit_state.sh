@@ -1,11 +1,11 @@
 #!/bin/bash
 # Commit the campaign's run folders every N minutes (default 30) while a run trains,
-# so that a session that ends abruptly loses at most the steps since the last commit.
+# so that a machine that stops abruptly loses at most the steps since the last commit.
 # Usage: nohup campaign/commit_state.sh [MINUTES] > campaign/logs/commit.log 2>&1 &
 # Only campaign/ is staged and committed; other work in the tree is left alone.
 # When the newest commit is already a state commit, it is amended instead of adding
-# another one: each checkpoint (MBs of binary) then reaches a submission once per
-# foreground commit, not once per interval (a submission's size is bounded).
+# another one: each checkpoint (MBs of binary) then reaches the history once per
+# foreground commit, not once per interval.
 cd "$(dirname "$0")/.." || exit 1
 minutes=${1:-30}
 subject="campaign: training state"
