@@ -5,7 +5,7 @@ and the descriptor name in it). Prints, per validation split, each group's mean 
 over its runs, the difference B - A, and how sure that difference is: a bootstrap over
 the split's pairs (each pair's PCK averaged over a group's runs, then the mean
 difference over resampled pairs), 5-95 %. Then each run's posed-scene errors. This is
-how docs/model.md ("Second seeds") calls the equal-budget bars.
+how campaign/EXPERIMENTS.md (second seeds) calls the equal-budget bars.
 
     python benchmarks/compare_runs.py \\
         --a runs/eval-study-fixed:gift runs/eval-study-fixed-s1:gift \\

@@ -4,7 +4,7 @@ Each row is a short ``gift train`` run (``--steps`` steps, no validation) on the
 images of ``make data``, in a temporary run folder, with the CPU recipe's settings
 (320x240, batch 2, 256 points, wide-half mix); the median of the per-step times in its
 log.csv after the first two steps (warm-up) is reported. Stage 2 starts from a stage-1
-extractor taken from the shipped ``gift`` weights. docs/model.md records a run.
+extractor taken from the shipped ``gift`` weights. docs/performance.md records a run.
 """
 
 from __future__ import annotations

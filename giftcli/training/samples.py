@@ -22,7 +22,8 @@ from .photometric import augment
 
 DOG_SIZES = (1.82, 1.98, 2.14, 2.39, 2.61, 2.95, 3.39, 4.15, 5.18, 8.04, 29.12)
 """DoG keypoint diameters in px at 11 evenly spaced quantiles, 1 % to 99 %: DoG (1024
-keypoints) on the 111 training images at 480x360, the test size (docs/model.md)."""
+keypoints) on the 111 training images at 480x360, the test size, measured once
+(campaign/EXPERIMENTS.md, "Window ablations")."""
 
 
 def draw_sizes(table: tuple[float, ...], count: int, rng: np.random.Generator) -> np.ndarray:
