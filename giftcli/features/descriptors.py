@@ -34,6 +34,7 @@ from ..model.weights import (
 from ..model.xfeat import XFeatNet, sample_descriptors, xfeat_input
 from ..runtime.devices import resolve_device
 from ..types import Keypoints
+from .presets import DEFAULT_SETTINGS
 
 logger = logging.getLogger("giftcli")
 
@@ -151,7 +152,7 @@ AnyDescriptor = LearnedDescriptor | XFeatDescriptor | SIFTDescriptor
 
 
 def load_descriptor(
-    name: str = "gift",
+    name: str = DEFAULT_SETTINGS.descriptor,
     device: torch.device | str = "auto",
     weights: Path | None = None,
     precision: str = "auto",
