@@ -151,6 +151,27 @@ def test_blur_is_cumulative(texture):
     assert not np.array_equal(warps.images[12], cv2.warpAffine(once, affine, size))
 
 
+def test_area_blur_matches_a_photo_taken_at_that_scale(texture):
+    """With ``blur="area"`` every level of a half-octave pyramid is about the image
+    resized by ``cv2.INTER_AREA`` (a photo at that scale: measured 0.5-1.8 gray levels
+    off on average at 1/1.4 .. 1/4); the cumulative blur of the reference is 3.9-5.3 off,
+    and level 0 stays the image itself."""
+    area, cumulative = (
+        warp_group(texture, np.zeros((0, 2)), GroupGrid(7, 0.7071, (0.0,), blur=b))
+        for b in ("area", "cumulative")
+    )
+    np.testing.assert_array_equal(area.images[0], texture)
+    for level in (1, 2, 4):
+        size = area.images[level].shape[1::-1]
+        photo = cv2.resize(texture, size, interpolation=cv2.INTER_AREA).astype(float)
+        off = [np.abs(x.images[level].astype(float) - photo).mean() for x in (area, cumulative)]
+        assert off[0] < 2.0 and off[0] < 0.6 * off[1], (level, off)
+    assert GroupGrid.from_dict(GroupGrid(blur="area").to_dict()).blur == "area"
+    assert "blur" not in GIFT_GRID.to_dict()  # older manifests read as they were
+    with pytest.raises(ValueError, match="unknown blur"):
+        GroupGrid(blur="box")
+
+
 def test_keypoints_not_rounded(texture):
     kp = np.array([[10.25, 20.75], [100.1, 3.3]])
     warps = warp_group(texture, kp, GIFT_GRID)

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from ..features.presets import DEFAULT_SETTINGS
+from ..model.group_sampling import BLURS
 from ..model.weights import ARCHITECTURES
 from ..training.homography_modes import MOTION_MIXES
 from ..training.samples import DOG_SIZES
@@ -136,6 +137,13 @@ from .policy import fail, logger, setup_logging, usage_error
     help="gift-dw: scale levels of the sampled pyramid [default: the architecture's, 11]",
 )
 @click.option(
+    "--window-blur",
+    type=click.Choice(BLURS),
+    default=None,
+    help="gift-dw, gift-xf: anti-aliasing of the pyramid's levels (area: each level as "
+    "sharp as a photo at that scale) [default: the architecture's, cumulative]",
+)
+@click.option(
     "--window-sizes",
     type=str,
     default=None,
@@ -174,6 +182,7 @@ def train(
     window_mode: str | None,
     window_reference_size: float | None,
     window_scale_step: float | None,
+    window_blur: str | None,
     window_depth: int | None,
     window_sizes: str | None,
     device: str,
@@ -214,6 +223,7 @@ def train(
         window_mode=window_mode,
         window_reference_size=window_reference_size,
         window_scale_step=window_scale_step,
+        window_blur=window_blur,
         window_depth=window_depth,
         precision=resolve_precision(precision, resolve_device(device)),
         sample=SampleConfig(

@@ -24,6 +24,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+BLURS = ("cumulative", "area")
+"""Anti-aliasing of the scale levels: ``cumulative``, the reference's (level i blurred i
+times at full resolution, the shipped gift models'), or ``area``, each level blurred
+once from the image as much as area resizing would (level 0 untouched)."""
+
 BORDER_VALUE = 127
 BLUR_KERNEL = (5, 5)
 BLUR_SIGMA = 1.5
@@ -34,15 +39,19 @@ class GroupGrid:
     """The sampled group elements: ``num_scales`` scales x the listed rotations.
 
     Scales are ``scale_step ** i`` for i = 0..num_scales-1. ``cyclic`` says that the
-    rotations cover the full circle evenly, so the rotation axis wraps around.
+    rotations cover the full circle evenly, so the rotation axis wraps around. ``blur``
+    is the anti-aliasing of the scale levels (:data:`BLURS`, see :func:`warp_group`).
     """
 
     num_scales: int = 5
     scale_step: float = 0.5
     rotations_deg: tuple[float, ...] = (-90.0, -45.0, 0.0, 45.0, 90.0)
     cyclic: bool = False
+    blur: str = "cumulative"
 
     def __post_init__(self) -> None:
+        if self.blur not in BLURS:
+            raise ValueError(f"unknown blur {self.blur!r}; choose from {list(BLURS)}")
         if self.num_scales < 1 or not self.rotations_deg:
             raise ValueError("a group grid needs at least one scale and one rotation")
         if not 0.0 < self.scale_step <= 1.0:
@@ -72,12 +81,15 @@ class GroupGrid:
         return self.num_scales * self.num_rotations
 
     def to_dict(self) -> dict:
-        return {
+        d = {
             "num_scales": self.num_scales,
             "scale_step": self.scale_step,
             "rotations_deg": list(self.rotations_deg),
             "cyclic": self.cyclic,
         }
+        if self.blur != "cumulative":  # manifests from before the setting stay as they were
+            d["blur"] = self.blur
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> GroupGrid:
@@ -86,6 +98,7 @@ class GroupGrid:
             scale_step=float(d["scale_step"]),
             rotations_deg=tuple(float(r) for r in d["rotations_deg"]),
             cyclic=bool(d["cyclic"]),
+            blur=str(d.get("blur", "cumulative")),
         )
 
 
@@ -140,9 +153,15 @@ class GroupWarps:
 def warp_group(image: np.ndarray, keypoints: np.ndarray, grid: GroupGrid) -> GroupWarps:
     """Warp an image and its keypoints by every element of ``grid``.
 
-    Before the warps of each scale level after the first, the working image is
-    blurred once more (5x5, sigma 1.5) at full resolution, so level i is blurred i
-    times: the cumulative anti-aliasing of the reference implementation.
+    With ``grid.blur == "cumulative"``, before the warps of each scale level after the
+    first the working image is blurred once more (5x5, sigma 1.5) at full resolution,
+    so level i is blurred i times: the anti-aliasing of the reference implementation.
+    With ``"area"`` level i is the image blurred once with sigma ``sqrt((1 / s_i^2 - 1)
+    / 12)`` px (a box of ``1 / s_i`` px less one pixel's own width), so that every level
+    is about what ``cv2.INTER_AREA`` resizing gives, as sharp as a photo taken at that
+    scale: level i of an image and level i + k of the image zoomed in by
+    ``1 / scale_step ** k`` then show the same content equally sharp, which a pretrained
+    backbone needs (the cumulative blur leaves every level but the first softer).
 
     Args:
         image: (H, W, 3) uint8 RGB image.
@@ -156,8 +175,10 @@ def warp_group(image: np.ndarray, keypoints: np.ndarray, grid: GroupGrid) -> Gro
     work = image
     images, affines, points = [], [], []
     for si, scale in enumerate(grid.scales):
-        if si > 0:
+        if si > 0 and grid.blur == "cumulative":
             work = cv2.GaussianBlur(work, BLUR_KERNEL, BLUR_SIGMA)
+        elif si > 0:
+            work = cv2.GaussianBlur(image, (0, 0), np.sqrt((1.0 / scale**2 - 1.0) / 12.0))
         for angle in grid.rotations_deg:
             affine, size = group_affine(width, height, scale, angle)
             warped = cv2.warpAffine(

@@ -106,7 +106,9 @@ class GroupWindow:
             count = round(360.0 / step)
             rotations, cyclic = tuple(-180.0 + step * j for j in range(count)), True
         k = self.scale_substeps
-        return GroupGrid((self.depth - 1) * k + 1, embed.scale_step ** (1 / k), rotations, cyclic)
+        return GroupGrid(
+            (self.depth - 1) * k + 1, embed.scale_step ** (1 / k), rotations, cyclic, embed.blur
+        )
 
 
 def rotation_step(grid: GroupGrid) -> float:

@@ -81,6 +81,9 @@ class TrainConfig:
     0.7071: half octaves); None keeps the architecture's."""
     window_depth: int | None = None
     """Detector windows: scale levels of the sampled pyramid; None keeps the architecture's."""
+    window_blur: str | None = None
+    """Detector windows: the anti-aliasing of the pyramid's levels
+    (:data:`giftcli.model.group_sampling.BLURS`); None keeps the architecture's."""
     sample: SampleConfig = field(default_factory=SampleConfig)
 
     def model_settings(self) -> ModelSettings:
@@ -92,7 +95,7 @@ class TrainConfig:
             "depth": self.window_depth,
         }
         changes = {k: v for k, v in asked.items() if v is not None}
-        if not changes and self.window_scale_step is None:
+        if not changes and self.window_scale_step is None and self.window_blur is None:
             return settings
         if settings.window.mode == "fixed":
             raise ValueError(
@@ -101,6 +104,8 @@ class TrainConfig:
         grid = settings.grid
         if self.window_scale_step is not None:
             grid = replace(grid, scale_step=self.window_scale_step)
+        if self.window_blur is not None:
+            grid = replace(grid, blur=self.window_blur)
         return replace(settings, grid=grid, window=replace(settings.window, **changes))
 
     def to_dict(self) -> dict:
