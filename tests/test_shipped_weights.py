@@ -25,12 +25,12 @@ from giftcli.io.images import read_image
 from giftcli.model.weights import read_manifest, weights_dir
 
 PAIR = Path(__file__).parent / "data" / "rot90"
-SHIPPED = ("gift", "gift-dw", "gift-r", "vcnn")
-MIN_PRECISION = {"gift-dw": 0.92, "gift-r": 0.92, "gift": 0.43, "vcnn": 0.04}
+SHIPPED = ("gift", "gift-dw", "gift-r", "gift-xf", "vcnn")
+MIN_PRECISION = {"gift-dw": 0.92, "gift-r": 0.92, "gift-xf": 0.92, "gift": 0.43, "vcnn": 0.04}
 """Each model must reach this precision and ten times the measured chance level: a few
 points under what the shipped weights measure (fp32, Intel Xeon Ice Lake: gift-dw 0.966,
-gift-r 0.965, gift 0.471, vcnn 0.062; bf16 within a point of these), so that a
-``gift-dw`` or ``gift-r`` that lost its rotation invariance fails."""
+gift-r 0.965, gift-xf 0.964, gift 0.471, vcnn 0.062; bf16 within a point of these), so that
+a ``gift-dw``, ``gift-r`` or ``gift-xf`` that lost its rotation invariance fails."""
 
 
 def _precision(
