@@ -7,10 +7,12 @@ import csv
 import json
 import math
 import shutil
+from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
+from conftest import sift_features_and_matches
 
 from giftcli.evaluation.ground_truth import (
     GroundTruthError,
@@ -39,6 +41,8 @@ from giftcli.evaluation.pose_metrics import (
 )
 from giftcli.matching.mutual_nn import MatchConfig
 from giftcli.sfm.relative_pose import estimate_relative_pose
+
+DEMO_SCENE = Path(__file__).resolve().parents[1] / "benchmarks" / "demo_scene"
 
 
 def rotation(axis, degrees) -> np.ndarray:
@@ -144,7 +148,79 @@ def test_relative_pose_is_camera0_to_camera1():
     np.testing.assert_allclose(R_0to1 @ (R0 @ X + t0) + t_0to1, R1 @ X + t1)
 
 
-@pytest.mark.parametrize(("estimator", "max_err_R_deg"), [("pycolmap", 0.5), ("opencv", 1.5)])
+def synthetic_correspondences(noise_px: float, seed: int = 0, outlier_fraction: float = 0.4):
+    """300 matches of random 3D points 4-10 m away seen by two 640x480 cameras 1 m apart
+    (rotated by 23 deg), with Gaussian noise and ``outlier_fraction`` of image 1's points
+    replaced by random ones: ``(k0, k1, camera0, camera1, true inlier mask)``."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    camera0 = pinhole("a.png", K, np.eye(3), np.zeros(3), 640, 480)
+    camera1 = pinhole("b.png", K, rotation([1, 4, 2], 23), np.array([-1.0, 0.1, 0.2]), 640, 480)
+    X = np.c_[rng.uniform(-3, 3, 300), rng.uniform(-2, 2, 300), rng.uniform(4, 10, 300)]
+
+    def project(camera):
+        x = (X @ camera.R.T + camera.t) @ K.T
+        return x[:, :2] / x[:, 2:] - 0.5 + rng.normal(0, noise_px, (len(X), 2))
+
+    k0, k1 = project(camera0), project(camera1)
+    outliers = rng.random(len(X)) < outlier_fraction
+    k1[outliers] = rng.uniform([0, 0], [640, 480], (outliers.sum(), 2))
+    return k0, k1, camera0, camera1, ~outliers
+
+
+@pytest.mark.parametrize(
+    ("noise_px", "max_err_R_deg", "max_err_t_deg"), [(0, 0.05, 0.2), (0.5, 0.5, 1)]
+)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_poselib_recovers_a_known_pose_through_outliers(
+    noise_px, max_err_R_deg, max_err_t_deg, seed
+):
+    k0, k1, camera0, camera1, inliers = synthetic_correspondences(noise_px, seed)
+    R_gt, t_gt = cam1_from_cam0(camera0, camera1)
+    c0, c1 = camera0.to_pycolmap(), camera1.to_pycolmap()
+    estimate = estimate_relative_pose(k0, k1, c0, c1, 1.0, "poselib")
+    assert estimate.success
+    assert rotation_error_deg(R_gt, estimate.R_0to1) < max_err_R_deg
+    assert translation_error_deg(t_gt, estimate.t_0to1) < max_err_t_deg
+    assert np.linalg.norm(estimate.t_0to1) == pytest.approx(1)
+    assert np.mean(estimate.inlier_mask == inliers) > 0.95  # the outliers are rejected
+    # The other direction is the inverse pose: camera 0 seen from camera 1.
+    back = estimate_relative_pose(k1, k0, c1, c0, 1.0, "poselib")
+    assert rotation_error_deg(R_gt.T, back.R_0to1) < max_err_R_deg
+    assert translation_error_deg(-R_gt.T @ t_gt, back.t_0to1) < max_err_t_deg
+    # Fewer than 5 matches is a failure, which pose-eval scores as 180 degrees.
+    assert not estimate_relative_pose(k0[:4], k1[:4], c0, c1, 1.0, "poselib").success
+    failed = evaluate_pair(
+        "s", camera0, camera1, k0[:4], k1[:4], PoseEvalConfig(estimator="poselib")
+    )
+    assert (failed.success, failed.err_R_deg, failed.err_t_deg) == (False, FAILED_DEG, FAILED_DEG)
+
+
+def test_poselib_agrees_with_pycolmap_on_the_demo_scene(tmp_path):
+    """The bundled demo scene, SIFT at 1024 DoG keypoints, all 28 pairs: the two LO-RANSAC
+    estimators agree pair by pair within the pose noise, and both are close to the truth."""
+    features, matches = sift_features_and_matches(DEMO_SCENE / "images", tmp_path, 1024)
+    _, cameras = load_ground_truth(DEMO_SCENE)
+    pairs = [(a, b) for a in sorted(cameras) for b in sorted(cameras) if a < b]
+    by_estimator = {
+        name: evaluate_matches(
+            "demo", cameras, features, matches, pairs, PoseEvalConfig(estimator=name)
+        )
+        for name in ("pycolmap", "poselib")
+    }
+    colmap, poselib = by_estimator["pycolmap"], by_estimator["poselib"]
+    assert len(poselib) == 28 and all(r.success for r in poselib + colmap)
+    assert np.median([r.err_R_deg for r in poselib]) < 0.2
+    for a, b in zip(colmap, poselib, strict=True):
+        assert abs(a.err_R_deg - b.err_R_deg) < max(0.25, 0.5 * a.err_R_deg), (a, b)
+        assert abs(a.num_inliers - b.num_inliers) <= 0.1 * a.num_inliers, (a, b)
+    auc = {name: summarize(results)["auc_5deg"] for name, results in by_estimator.items()}
+    assert auc["poselib"] == pytest.approx(auc["pycolmap"], abs=0.05)
+
+
+@pytest.mark.parametrize(
+    ("estimator", "max_err_R_deg"), [("pycolmap", 0.5), ("opencv", 1.5), ("poselib", 0.5)]
+)
 def test_small_errors_with_good_matches(posed_scene, scene_matches, estimator, max_err_R_deg):
     features, matches = scene_matches
     _, cameras = load_ground_truth(posed_scene)

@@ -1,9 +1,9 @@
 """Two-view geometry from matched keypoints: calibrated relative pose (essential matrix,
-pycolmap or OpenCV) and, for pictures without intrinsics, fundamental-matrix inliers.
+pycolmap, OpenCV or poselib) and, for pictures without intrinsics, fundamental-matrix inliers.
 
 Keypoints come in gift's convention (centre of the top-left pixel at (0, 0)); they
 are shifted to COLMAP's (+0.5) here, the boundary where the cameras' principal points
-are defined. Thresholds are in pixels for both estimators.
+are defined. Thresholds are in pixels for every estimator.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import numpy as np
 MIN_MATCHES = 5
 """Fewer matches than this (the 5-point minimum) is a failed estimate, not an attempt."""
 
-ESTIMATORS = ("pycolmap", "opencv")
+ESTIMATORS = ("pycolmap", "opencv", "poselib")
 
 DEFAULT_THRESHOLD_PX = 1.0
 """Pose RANSAC threshold: on clean synthetic matches, pycolmap's estimate degrades
@@ -56,7 +56,10 @@ def estimate_relative_pose(
     in px, then non-linear refinement on its inliers. ``opencv``: ``findEssentialMat``
     (RANSAC) on undistorted normalised points with the threshold divided by the mean
     focal length, each of its stacked solutions tried with ``recoverPose``, the one
-    with most cheirality inliers kept.
+    with most cheirality inliers kept. ``poselib``: ``poselib.estimate_relative_pose``,
+    LO-RANSAC on the essential matrix scoring the Sampson error in px, then bundle
+    refinement of the pose with a Cauchy loss on its inliers (the estimator of the
+    LightGlue / glue-factory two-view benchmarks).
 
     Shape:
         keypoints0, keypoints1: (M, 2), row i of one matches row i of the other.
@@ -80,6 +83,8 @@ def estimate_relative_pose(
         return PoseEstimate.failure(len(p0))
     if method == "opencv":
         return _opencv_pose(p0, p1, camera0, camera1, threshold_px, random_seed)
+    if method == "poselib":
+        return _poselib_pose(p0, p1, camera0, camera1, threshold_px, random_seed)
     options = pycolmap.RANSACOptions(max_error=threshold_px, random_seed=random_seed)
     result = pycolmap.estimate_relative_pose(camera0, p0, camera1, p1, options)
     if result is None:
@@ -112,6 +117,22 @@ def _opencv_pose(p0, p1, camera0, camera1, threshold_px, random_seed) -> PoseEst
             t = t.reshape(3)
             best = PoseEstimate(True, R, t / np.linalg.norm(t), pose_mask.reshape(-1) > 0)
     return best
+
+
+def _poselib_pose(p0, p1, camera0, camera1, threshold_px, random_seed) -> PoseEstimate:
+    import poselib
+
+    cameras = [
+        poselib.Camera(c.model.name, [float(v) for v in c.params], c.width, c.height)
+        for c in (camera0, camera1)
+    ]
+    ransac = {"max_epipolar_error": threshold_px, "seed": random_seed}
+    pose, info = poselib.estimate_relative_pose(p0, p1, *cameras, ransac, {})
+    mask = np.asarray(info.get("inliers", []), bool).reshape(-1)
+    t = np.asarray(pose.t, np.float64)
+    if mask.shape != (len(p0),) or mask.sum() < MIN_MATCHES or not np.linalg.norm(t) > 0:
+        return PoseEstimate.failure(len(p0))
+    return PoseEstimate(True, np.asarray(pose.R, np.float64), t / np.linalg.norm(t), mask)
 
 
 def fundamental_inliers(
