@@ -47,6 +47,7 @@ bench: install data
 	$(BIN)/python benchmarks/speed.py
 	$(BIN)/python benchmarks/train_speed.py
 	$(BIN)/python benchmarks/quality.py
+	$(BIN)/python benchmarks/posed_scenes.py
 	$(BIN)/python benchmarks/scale_identity.py
 	$(BIN)/python benchmarks/dog_geometry.py
 	$(BIN)/python benchmarks/cluster.py

@@ -4,12 +4,10 @@ Builds the four synthetic splits (illum, view, es, and er over the full circle) 
 benchmarks/validation_images.txt (cached under results/validation/), runs PCK with DoG
 keypoints (1024 per image) shared by every descriptor (default: gift-dw, gift, gift-r,
 vcnn, sift; ``--descriptors`` and ``--weights`` for others), prints the
-markdown table and writes results/quality.{md,json}; then the two posed scenes ``zoom``
-and ``rolled`` (benchmarks/posed_scenes.py) through ``gift pose-eval``'s code
-(consecutive pairs, same DoG keypoints for every descriptor; results/scenes/); then the
-rotation and scale sweeps on the first --sweep-images listed images
-(results/sweep_{rotation,scale}.{csv,png}). A descriptor without weights is reported as not
-run and the others go on.
+markdown table and writes results/quality.{md,json}; then the rotation and scale sweeps on
+the first --sweep-images listed images (results/sweep_{rotation,scale}.{csv,png}). A
+descriptor without weights is reported as not run and the others go on. The posed scenes
+are benchmarks/posed_scenes.py's.
 """
 
 from __future__ import annotations
@@ -23,54 +21,21 @@ import time
 from pathlib import Path
 
 import click
-from posed_scenes import build_scenes
 
 from giftcli import __version__
 from giftcli.cli.policy import fail, setup_logging
 from giftcli.data.homography_pairs import load_pairs, write_synthetic_set
 from giftcli.data.synthetic_views import SPLITS, SYNTHETIC_SIZE, crop_to_size
 from giftcli.evaluation.pck import evaluate_pck
-from giftcli.evaluation.pose_eval import PoseEvalConfig, evaluate_poses
-from giftcli.evaluation.pose_metrics import format_table
 from giftcli.evaluation.sweeps import sweep_pck, write_sweep
 from giftcli.features.descriptors import load_descriptors
 from giftcli.features.detectors import DoGDetector
-from giftcli.features.presets import ExtractSettings
 from giftcli.io.images import ImageError, list_images, read_image
 from giftcli.runtime.atomic import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
 DESCRIPTORS = "gift-dw,gift-s,gift,gift-r,vcnn,sift"
 MAX_KEYPOINTS = 1024
-SCENE_ROWS = (
-    ("failed pairs", "num_failed", "{:.0f}"),
-    ("mean rotation error (deg)", "mean_err_R_deg", "{:.2f}"),
-    ("median rotation error (deg)", "median_err_R_deg", "{:.3f}"),
-    ("pose AUC@5 deg", "auc_5deg", "{:.1%}"),
-    ("pose AUC@20 deg", "auc_20deg", "{:.1%}"),
-)
-
-
-def evaluate_scenes(
-    data: Path, results: Path, descriptors: list, weights: Path | None, device: str
-) -> dict[str, dict]:
-    """Pose errors of every descriptor on the zoom and rolled scenes: {scene: {name: summary}}."""
-    tables: dict[str, dict] = {}
-    for scene, path in build_scenes(data, results / "scenes").items():
-        for descriptor in descriptors:
-            config = PoseEvalConfig(
-                pairs="consecutive",
-                extraction=ExtractSettings(
-                    descriptor.name, max_keypoints=MAX_KEYPOINTS, resize_max=0
-                ),
-                weights=weights,
-                device=device,
-                precision=descriptor.precision,
-            )
-            work = results / "scenes" / f"{scene}-eval" / descriptor.name
-            report = evaluate_poses(path, work, config, overwrite=True)
-            tables.setdefault(scene, {})[descriptor.name] = report.summaries[path.name]
-    return tables
 
 
 def build_validation_set(
@@ -133,7 +98,6 @@ def build_validation_set(
     "--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True
 )
 @click.option("--descriptors", default=DESCRIPTORS, show_default=True, help="comma-separated names")
-@click.option("--no-scenes", is_flag=True, help="skip the zoom and rolled posed scenes")
 @click.option("--pairs-per-image", type=click.IntRange(min=1), default=2, show_default=True)
 @click.option("--sweep-images", type=click.IntRange(min=0), default=4, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -146,13 +110,12 @@ def main(
     device: str,
     precision: str,
     descriptors: str,
-    no_scenes: bool,
     pairs_per_image: int,
     sweep_images: int,
     seed: int,
     quiet: bool,
 ) -> None:
-    """PCK of every descriptor on the validation splits, the posed scenes and the sweeps."""
+    """PCK of every descriptor on the validation splits, and the sweeps."""
     setup_logging(quiet)
     start = time.perf_counter()
     try:
@@ -178,13 +141,6 @@ def main(
         click.echo(f"\n## Quality: {len(pairs)} validation pairs ({results / 'quality.json'})\n")
         click.echo(table)
         click.echo("precision: " + ", ".join(f"{d.name} {d.precision}" for d in descriptors))
-        if not no_scenes:
-            scenes = evaluate_scenes(data, results, descriptors, weights, device)
-            atomic_write_text(results / "scenes.json", json.dumps(scenes, indent=2) + "\n")
-            for scene, columns in scenes.items():
-                click.echo(f"\n## Posed scene {scene}: 7 consecutive pairs, DoG {MAX_KEYPOINTS}\n")
-                click.echo(format_table(columns, SCENE_ROWS))
-        posed = time.perf_counter()
         images = [crop_to_size(read_image(p)) for p in paths[:sweep_images]]
         for kind in ("rotation", "scale") if images else ():
             sweep = sweep_pck(images, detector, descriptors, kind, progress=not quiet)
@@ -196,7 +152,7 @@ def main(
     end = time.perf_counter()
     click.echo(
         f"quality.py: {end - start:.0f} s (building/loading the set {built - start:.0f} s, "
-        f"PCK {scored - built:.0f} s, scenes {posed - scored:.0f} s, sweeps {end - posed:.0f} s)"
+        f"PCK {scored - built:.0f} s, sweeps {end - scored:.0f} s)"
     )
 
 
