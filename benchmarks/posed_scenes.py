@@ -322,15 +322,16 @@ def main(
     start = time.perf_counter()
     wanted = {n.strip() for n in descriptors.split(",")} if descriptors else None
     try:
-        if not data.is_dir():
-            fail(f"{data}: not a directory; run `make data` to unpack the wallpapers")
-        paths = {"demo": DEMO_SCENE, **build_scenes(data, results / "posed_scenes")}
-        if scenes:
-            names = [n.strip() for n in scenes.split(",")]
-            unknown = sorted(set(names) - set(paths))
-            if unknown:
-                fail(f"--scenes: unknown {', '.join(unknown)}; choose from {', '.join(paths)}")
-            paths = {n: paths[n] for n in names}
+        names = [n.strip() for n in scenes.split(",")] if scenes else ["demo", *TEXTURES]
+        unknown = sorted(set(names) - {"demo", *TEXTURES})
+        if unknown:
+            fail(f"--scenes: unknown {', '.join(unknown)}; choose from demo, {', '.join(TEXTURES)}")
+        paths = {"demo": DEMO_SCENE}
+        if set(names) & set(TEXTURES):
+            if not data.is_dir():
+                fail(f"{data}: not a directory; run `make data` to unpack the wallpapers")
+            paths.update(build_scenes(data, results / "posed_scenes"))
+        paths = {n: paths[n] for n in names}
         rows, skipped = [], {}
         for detector, descriptor in ROWS:
             if wanted is not None and descriptor not in wanted:
