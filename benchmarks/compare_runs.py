@@ -4,7 +4,8 @@ Each run is ``RESULTS_DIR:DESCRIPTOR`` (the ``--results`` folder of a ``quality.
 and the descriptor name in it). Prints, per validation split, each group's mean PCK@5
 over its runs, the difference B - A, and how sure that difference is: a bootstrap over
 the split's pairs (each pair's PCK averaged over a group's runs, then the mean
-difference over resampled pairs), 5-95 %. Then each run's posed-scene errors. This is
+difference over resampled pairs), 5-95 %. Then each run's posed-scene errors (the
+``scenes.json`` that ``posed_scenes.py --results RESULTS_DIR`` writes). This is
 how docs/model.md ("Second seeds") calls the equal-budget bars.
 
     python benchmarks/compare_runs.py \\

@@ -26,7 +26,7 @@ from giftcli.io.hdf5 import read_pair_matches
 from giftcli.io.images import write_png
 from giftcli.model.weights import WeightsError
 from giftcli.sfm.reconstruction import ReconstructionError
-from giftcli.sfm.relative_pose import estimate_relative_pose
+from giftcli.sfm.relative_pose import DEFAULT_ESTIMATOR, estimate_relative_pose
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE = Path(__file__).resolve().parent / "demo_scene"
@@ -123,7 +123,7 @@ def main() -> int:
         except WeightsError as e:
             missing[name] = str(e)
     print(f"Relative pose on {SCENE.relative_to(ROOT)} (28 pairs, DoG {MAX_KEYPOINTS} keypoints,")
-    print("mutual NN, pycolmap essential matrix at 1 px; errors in degrees)\n")
+    print(f"mutual NN, {DEFAULT_ESTIMATOR} essential matrix at 1 px; errors in degrees)\n")
     print(format_table(columns, TABLE_ROWS + MODEL_ROWS))
     print(
         f"\nmatch pictures ({PICTURE_PAIR[0]}, {PICTURE_PAIR[1]}): "

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from ..sfm.relative_pose import DEFAULT_THRESHOLD_PX, ESTIMATORS
+from ..sfm.relative_pose import DEFAULT_ESTIMATOR, DEFAULT_THRESHOLD_PX, ESTIMATORS
 from .options import (
     colmap_logging,
     descriptor_choice,
@@ -42,7 +42,9 @@ from .policy import logger, setup_logging, usage_error
     show_default=True,
     help="all, consecutive, or a pairs file",
 )
-@click.option("--estimator", type=click.Choice(ESTIMATORS), default="pycolmap", show_default=True)
+@click.option(
+    "--estimator", type=click.Choice(ESTIMATORS), default=DEFAULT_ESTIMATOR, show_default=True
+)
 @click.option(
     "--threshold",
     type=click.FloatRange(0, min_open=True),

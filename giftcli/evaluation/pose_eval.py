@@ -28,7 +28,12 @@ from ..matching.match_pairs import match
 from ..matching.mutual_nn import MatchConfig
 from ..matching.pairs import pairs_exhaustive, pairs_sequential, read_pairs, write_pairs
 from ..runtime.atomic import atomic_write_text
-from ..sfm.relative_pose import DEFAULT_THRESHOLD_PX, ESTIMATORS, estimate_relative_pose
+from ..sfm.relative_pose import (
+    DEFAULT_ESTIMATOR,
+    DEFAULT_THRESHOLD_PX,
+    ESTIMATORS,
+    estimate_relative_pose,
+)
 from ..types import Pair
 from .ground_truth import (
     GroundTruthError,
@@ -67,7 +72,7 @@ class PoseEvalConfig:
     """
 
     pairs: str | Path = "all"
-    estimator: str = "pycolmap"
+    estimator: str = DEFAULT_ESTIMATOR
     threshold_px: float = DEFAULT_THRESHOLD_PX
     matcher: MatchConfig = MatchConfig()
     extraction: ExtractSettings = ExtractSettings()

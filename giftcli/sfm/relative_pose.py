@@ -18,6 +18,10 @@ MIN_MATCHES = 5
 
 ESTIMATORS = ("pycolmap", "opencv", "poselib")
 
+DEFAULT_ESTIMATOR = "poselib"
+"""The estimator of ``gift pose-eval``: the most accurate of the three on the posed scenes
+of ``make bench`` (docs/evaluation.md, "Posed scenes")."""
+
 DEFAULT_THRESHOLD_PX = 1.0
 """Pose RANSAC threshold: on clean synthetic matches, pycolmap's estimate degrades
 visibly from 2 px up (0.05 deg at 0.5 px, 0.8 deg at 2 px, 2 deg at 4 px)."""
@@ -47,7 +51,7 @@ def estimate_relative_pose(
     camera0,
     camera1,
     threshold_px: float = DEFAULT_THRESHOLD_PX,
-    method: str = "pycolmap",
+    method: str = DEFAULT_ESTIMATOR,
     random_seed: int = 0,
 ) -> PoseEstimate:
     """Calibrated relative pose of camera 1 w.r.t. camera 0 from matched keypoints.
