@@ -2,7 +2,7 @@
 
 Four photos from Debian's ``opencv-doc`` package (OpenCV's sample data, Apache-2.0 /
 BSD-3-Clause) texture the floor, walls and a panel of a room corner
-(:func:`giftcli.data.plane_scenes.room_corner_quads`), seen by 8 cameras on an arc.
+(:func:`giftcli.evaluation.plane_scenes.room_corner_quads`), seen by 8 cameras on an arc.
 The output holds the JPEG views in ``images/`` and their exact cameras as a COLMAP
 text model in ``sparse/``. Reproduce it with::
 
@@ -18,7 +18,7 @@ import argparse
 import shutil
 from pathlib import Path
 
-from giftcli.data.plane_scenes import orbit_cameras, room_corner_quads, write_posed_scene
+from giftcli.evaluation.plane_scenes import orbit_cameras, room_corner_quads, write_posed_scene
 from giftcli.io.images import read_image
 from giftcli.runtime.atomic import atomic_write_text
 

@@ -1,6 +1,6 @@
 """The two posed benchmark scenes of ``make bench``: ``zoom`` and ``rolled``.
 
-Both are the room corner of :func:`giftcli.data.plane_scenes.room_corner_quads` textured with
+Both are the room corner of :func:`giftcli.evaluation.plane_scenes.room_corner_quads` textured with
 four held-out validation wallpapers (:data:`TEXTURES`, never trained on) and seen by 8
 cameras on an arc (640x480), rendered with sensor noise and JPEG compression:
 
@@ -24,14 +24,14 @@ import cv2
 import numpy as np
 
 from giftcli import __version__
-from giftcli.data.plane_scenes import (
+from giftcli.evaluation.ground_truth import PosedImage, pinhole
+from giftcli.evaluation.plane_scenes import (
     TexturedQuad,
     look_at,
     orbit_cameras,
     room_corner_quads,
     write_posed_scene,
 )
-from giftcli.evaluation.ground_truth import PosedImage, pinhole
 from giftcli.io.images import read_image
 from giftcli.runtime.atomic import atomic_write_text
 

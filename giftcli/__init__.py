@@ -22,17 +22,18 @@ from .runtime.cpu_defaults import apply_cpu_runtime_defaults
 
 apply_cpu_runtime_defaults()
 
+from .dispatch import extract, match
 from .evaluation.pose_eval import PoseEvalConfig, PoseEvalReport, evaluate_poses
 from .features.descriptors import DESCRIPTORS, load_descriptor
 from .features.detectors import DETECTORS, make_detector
-from .features.extraction import ExtractReport, extract
+from .features.extraction import ExtractReport
 from .features.presets import DEFAULT_PRESET, PRESETS, ExtractSettings
-from .io.colmap.importer import ImportReport, import_colmap
 from .io.hdf5 import read_features, read_matches
 from .io.images import read_image
-from .matching.match_pairs import MatchReport, match
+from .matching.match_pairs import MatchReport
 from .matching.mutual_nn import MatchConfig
 from .matching.pairs import make_pairs
+from .sfm.colmap_import import ImportReport, import_colmap
 from .sfm.reconstruction import ReconstructionReport, reconstruct
 from .types import Features, Keypoints
 

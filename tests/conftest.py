@@ -215,8 +215,8 @@ def texture() -> np.ndarray:
 def posed_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A posed sequence: 5 rendered 320x240 views of textured planes (``images/*.png``)
     with their exact cameras as a COLMAP text model (``sparse/``)."""
-    from giftcli.data.plane_scenes import orbit_cameras, render_view, room_corner_quads
     from giftcli.evaluation.ground_truth import write_colmap_model
+    from giftcli.evaluation.plane_scenes import orbit_cameras, render_view, room_corner_quads
 
     root = tmp_path_factory.mktemp("scene") / "planes"
     (root / "images").mkdir(parents=True)

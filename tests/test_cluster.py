@@ -23,15 +23,24 @@ from click.testing import CliRunner
 from conftest import make_texture, write_bad_images, write_image
 
 from giftcli.cli import cli
-from giftcli.cluster.driver import extract_on_cluster
+from giftcli.cluster.driver import extract_on_cluster, match_on_cluster
 from giftcli.cluster.engine import ClusterError, ClusterSpec, connect
 from giftcli.cluster.shards import Shard, make_shards
 from giftcli.cluster.workers import DescriptorPlugin
 from giftcli.features.descriptors import load_descriptor
 from giftcli.features.detectors import make_detector
 from giftcli.features.extraction import provenance
-from giftcli.io.hdf5 import H5FeatureSink, read_features, read_matches
+from giftcli.io.hdf5 import (
+    H5FeatureSink,
+    H5FeatureSource,
+    H5MatchSink,
+    read_features,
+    read_matches,
+)
 from giftcli.io.staged_h5 import list_h5_names, read_attrs
+from giftcli.matching.match_pairs import match_provenance
+from giftcli.matching.mutual_nn import MatchConfig
+from giftcli.matching.pairs import pairs_exhaustive
 from giftcli.model.weights import WeightsError, read_manifest
 
 DATA = Path(__file__).parent / "data"
@@ -189,6 +198,57 @@ def test_a_killed_worker_loses_only_its_task(
     assert report.failed == {}
     assert_same_features(out, reference)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["features.h5"]
+
+
+def kill_a_busy_worker_once(client, shards: Path, pids: dict, killed: list) -> threading.Thread:
+    """A thread that SIGKILLs a worker with a task once the first shard of the run whose
+    shard folder is ``shards`` is finished (its record written), and puts its pid in
+    ``killed``."""
+
+    def kill() -> None:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            finished = [p for p in shards.glob("*.json") if p.name != "plan.json"]
+            busy = [address for address, keys in client.processing().items() if keys]
+            if finished and busy:
+                killed.append(pids[busy[0]])
+                os.kill(pids[busy[0]], signal.SIGKILL)
+                return
+            time.sleep(0.002)
+
+    thread = threading.Thread(target=kill)
+    thread.start()
+    return thread
+
+
+def assert_same_matches(path: Path, reference: Path, pairs: list) -> None:
+    assert read_attrs(path) == read_attrs(reference)
+    assert sorted(list_h5_names(path)) == sorted(list_h5_names(reference))
+    for name0, name1 in pairs:
+        got, want = read_matches(path, name0, name1), read_matches(reference, name0, name1)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+
+
+def test_a_killed_worker_loses_only_its_matching_task(cluster, reference, tmp_path):
+    address, client = cluster
+    one, out = tmp_path / "one.h5", tmp_path / "matches.h5"
+    gift("match", reference, "-o", one, "-q")
+    source = H5FeatureSource(reference)
+    pairs = pairs_exhaustive(source.names())
+    pids = client.run(os.getpid)
+    killed: list[int] = []
+    killer = kill_a_busy_worker_once(client, out.with_name("matches.h5.shards"), pids, killed)
+    sink = H5MatchSink(out, match_provenance(source.attrs, MatchConfig()))
+    spec = ClusterSpec(address=address)
+    try:
+        report = match_on_cluster(spec, out, source, pairs, [sink], shard_size=3)
+    finally:
+        killer.join()
+    assert len(killed) == 1 and killed[0] not in client.run(os.getpid).values()
+    assert report.done == len(pairs) == 45
+    assert_same_matches(out, one, pairs)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["matches.h5", "one.h5"]
 
 
 def test_a_killed_driver_resumes_from_the_finished_shards(

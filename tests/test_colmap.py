@@ -16,7 +16,6 @@ from giftcli.features.descriptors import load_descriptor
 from giftcli.features.detectors import make_detector
 from giftcli.features.extraction import extract_features, provenance
 from giftcli.io.colmap.cameras import read_intrinsics
-from giftcli.io.colmap.importer import import_colmap
 from giftcli.io.colmap.schema import ColmapError, read_schema, schema_kept
 from giftcli.io.colmap.sinks import ColmapFeatureSink, ColmapMatchSink
 from giftcli.io.colmap.source import ColmapFeatureSource
@@ -25,6 +24,7 @@ from giftcli.io.images import read_image
 from giftcli.io.staged_h5 import OutputMismatchError
 from giftcli.matching.match_pairs import match_pairs
 from giftcli.matching.pairs import pairs_exhaustive
+from giftcli.sfm.colmap_import import import_colmap
 
 CALIBRATED = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
 UNDEFINED = pycolmap.TwoViewGeometryConfiguration.UNDEFINED

@@ -27,7 +27,6 @@ from conftest import (
 
 from giftcli.cli import cli
 from giftcli.evaluation.ground_truth import read_colmap_model
-from giftcli.io.colmap.importer import import_colmap
 from giftcli.io.colmap.schema import (
     SCHEMA3_USER_VERSION,
     ColmapError,
@@ -38,6 +37,7 @@ from giftcli.io.colmap.schema import (
 )
 from giftcli.io.colmap.source import ColmapFeatureSource
 from giftcli.io.hdf5 import H5FeatureSource
+from giftcli.sfm.colmap_import import import_colmap
 from giftcli.sfm.reconstruction import reconstruct
 
 DEMO_SCENE = Path(__file__).resolve().parents[1] / "benchmarks" / "demo_scene"

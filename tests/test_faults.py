@@ -25,13 +25,13 @@ from giftcli.cli import cli
 from giftcli.features.descriptors import SIFTDescriptor, load_descriptor
 from giftcli.features.detectors import make_detector
 from giftcli.features.extraction import describe_cost, extract_features, provenance
+from giftcli.features.memory_guard import GB, DescribeCost, MemoryBudgetError, available_bytes
 from giftcli.io import staged_h5
 from giftcli.io.colmap import sinks as colmap_sinks
 from giftcli.io.hdf5 import H5FeatureSink, read_features
 from giftcli.io.images import ImageError, list_images, read_image, resized_size
 from giftcli.io.staged_h5 import list_h5_names, read_attrs
 from giftcli.matching import match_pairs as match_features
-from giftcli.runtime.memory_guard import GB, DescribeCost, MemoryBudgetError, available_bytes
 from giftcli.runtime.output_lock import OutputBusyError, OutputLock
 
 GIFT = [sys.executable, "-m", "giftcli"]

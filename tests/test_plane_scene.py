@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from conftest import make_texture
 
-from giftcli.data.plane_scenes import orbit_cameras, room_corner_quads, write_posed_scene
 from giftcli.evaluation.ground_truth import load_ground_truth
+from giftcli.evaluation.plane_scenes import orbit_cameras, room_corner_quads, write_posed_scene
 
 
 def test_rolls_turn_each_camera_about_its_optical_axis():

@@ -8,10 +8,10 @@ import pycolmap
 import pytest
 from conftest import centroid_near, has_only_colmap3_tables, pose_errors
 
-from giftcli.data.plane_scenes import TexturedQuad, look_at, render_view
 from giftcli.evaluation.ground_truth import pinhole, read_colmap_model
-from giftcli.io.colmap.importer import import_colmap
+from giftcli.evaluation.plane_scenes import TexturedQuad, look_at, render_view
 from giftcli.io.colmap.schema import ColmapError, read_schema
+from giftcli.sfm.colmap_import import import_colmap
 from giftcli.sfm.reconstruction import ReconstructionError, reconstruct
 
 

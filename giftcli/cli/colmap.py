@@ -75,8 +75,8 @@ def import_colmap(
     quiet: bool,
 ) -> None:
     """Write FEATURES and MATCHES into a new COLMAP database and verify the pairs."""
-    from ..io.colmap.importer import import_colmap as run_import
     from ..io.colmap.verification import VerificationOptions
+    from ..sfm.colmap_import import import_colmap as run_import
 
     setup_logging(quiet)
     if reconstruct_to is not None and image_dir is None:

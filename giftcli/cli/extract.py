@@ -113,7 +113,7 @@ def extract(
     """Detect keypoints and describe them for every image under IMAGE_DIR."""
     from dataclasses import replace
 
-    from ..features.extraction import extract as run_extract
+    from ..dispatch import extract as run_extract
 
     setup_logging(quiet)
     if output is None and colmap_db is None:

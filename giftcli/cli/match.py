@@ -91,8 +91,8 @@ def match(
     quiet: bool,
 ) -> None:
     """Mutual nearest-neighbour matching of FEATURES over image pairs."""
+    from ..dispatch import match as run_match
     from ..io.colmap.verification import VerificationOptions
-    from ..matching.match_pairs import match as run_match
     from ..matching.mutual_nn import MatchConfig
 
     setup_logging(quiet)

@@ -4,32 +4,28 @@ a COLMAP database."""
 from __future__ import annotations
 
 import contextlib
-import functools
 import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 import torch
 
 from .. import __version__
+from ..features.memory_guard import GB, DescribeCost, available_bytes
 from ..io.colmap.schema import schema_kept
 from ..io.colmap.sinks import ColmapFeatureSink
 from ..io.hdf5 import H5FeatureSink
 from ..io.images import ImageError, list_images, read_image, resize_max, resized_size
 from ..io.text_lists import valid_name
 from ..model.networks import InputTooSmallError
-from ..runtime.memory_guard import GB, DescribeCost, available_bytes
 from ..runtime.progress import progress_bar
 from ..types import Descriptor, Detector, Features, FeatureSink
 from .descriptors import load_descriptor
 from .detectors import GridDetector, make_detector
 from .presets import DEFAULT_PRESET, PRESETS, ExtractSettings
-
-if TYPE_CHECKING:
-    from ..cluster.engine import ClusterSpec
 
 logger = logging.getLogger("giftcli")
 
@@ -108,7 +104,7 @@ class ExtractReport:
 
 
 def describe_cost(detector: Detector, descriptor: Descriptor) -> DescribeCost:
-    """The memory one image's extraction takes with these (:mod:`giftcli.runtime.memory_guard`)."""
+    """The memory one image's extraction takes with these (:mod:`giftcli.features.memory_guard`)."""
     if isinstance(detector, GridDetector):
         return DescribeCost(descriptor.name, keypoints_per_megapixel=1e6 / detector.step**2)
     if detector.max_keypoints:
@@ -134,7 +130,7 @@ def extract_features(
     cannot be read, a name with whitespace (pairs files cannot hold it), an image
     whose description would need more than ``memory_budget`` bytes (default: the
     memory available at the start, when describing on the CPU; see
-    :mod:`giftcli.runtime.memory_guard`) or more GPU memory than there is. An image
+    :mod:`giftcli.features.memory_guard`) or more GPU memory than there is. An image
     without keypoints is stored with empty arrays and listed in ``empty``. After an
     error or an interrupt the sink is aborted (:meth:`FeatureSink.abort`), not closed.
 
@@ -196,6 +192,23 @@ def extract_features(
     return report
 
 
+class ExtractRun(Protocol):
+    """What :func:`extract` runs in the sink it opened: :func:`extract_features`, or a
+    function with its arguments (:mod:`giftcli.dispatch` gives the cluster's)."""
+
+    def __call__(
+        self,
+        image_dir: Path,
+        sink: FeatureSink,
+        detector: Detector,
+        descriptor: Descriptor,
+        max_side: int | None,
+        image_list: Path | None,
+        progress: bool,
+        memory_budget: int | None,
+    ) -> ExtractReport: ...
+
+
 def extract(
     image_dir: Path,
     output: Path | None = None,
@@ -210,8 +223,7 @@ def extract(
     max_memory_gb: float | None = None,
     overwrite: bool = False,
     progress: bool = False,
-    cluster: ClusterSpec | str | None = None,
-    shard_size: int | None = None,
+    run: ExtractRun = extract_features,
 ) -> ExtractReport:
     """Extract the features of a folder of images into a features file (``output``),
     a COLMAP database (``colmap_db``), or both; a rerun resumes.
@@ -225,8 +237,7 @@ def extract(
         device, precision: where and in which precision learned descriptors run.
         max_memory_gb: refuse images whose description would need more (CPU only).
         overwrite: recompute every image and replace the outputs.
-        cluster, shard_size: run on this Dask cluster (``local:N``, ``tcp://HOST:PORT``),
-            ``shard_size`` images a task (:func:`giftcli.cluster.driver.extract_on_cluster`).
+        run: what extracts the images into the opened outputs (default: this process).
 
     Returns:
         The report, with the outputs it wrote (``output``, ``database``). Images that
@@ -264,18 +275,6 @@ def extract(
             opened.pop_all()
         sink = sinks[0] if len(sinks) == 1 else TeeSink(sinks)
         budget = None if max_memory_gb is None else int(max_memory_gb * GB)
-        run = extract_features
-        if cluster is not None:
-            from ..cluster.driver import extract_on_cluster
-
-            run = functools.partial(
-                extract_on_cluster,
-                cluster,
-                output or colmap_db,
-                weights=weights,
-                overwrite=overwrite,
-                shard_size=shard_size,
-            )
         report = run(
             image_dir, sink, detector, descriptor, settings.resize_max, image_list, progress, budget
         )

@@ -84,6 +84,12 @@ def features_datasets(features: Features) -> dict[str, np.ndarray]:
     }
 
 
+def matches0_to_pairs(matches0: np.ndarray) -> np.ndarray:
+    """hloc's (N0,) ``matches0`` (-1 = none) as (M, 2) int64 ``[idx0, idx1]`` index pairs."""
+    idx0 = np.flatnonzero(matches0 >= 0)
+    return np.stack([idx0, matches0[idx0]], 1).astype(np.int64)
+
+
 def read_matches(path: Path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
     """Matches of a pair as ``(M, 2)`` int indices ``[idx0, idx1]`` and their scores.
 
@@ -101,9 +107,8 @@ def read_matches(path: Path, name0: str, name1: str) -> tuple[np.ndarray, np.nda
             if key in f:
                 m0 = f[key]["matches0"][()].astype(np.int64)
                 s0 = f[key]["matching_scores0"][()].astype(np.float32)
-                valid = np.flatnonzero(m0 >= 0)
-                pairs = np.stack([valid, m0[valid]], 1)
-                return (pairs[:, ::-1].copy() if flip else pairs), s0[valid]
+                pairs = matches0_to_pairs(m0)
+                return (pairs[:, ::-1].copy() if flip else pairs), s0[m0 >= 0]
     raise NotInFileError(f"{path}: no matches for pair ({name0!r}, {name1!r})")
 
 

@@ -15,7 +15,7 @@ import functools
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import torch
 
@@ -31,9 +31,6 @@ from ..runtime.progress import progress_bar
 from ..types import FeatureSource, MatchSink, Pair
 from .mutual_nn import MatchConfig, mutual_nn_match
 from .pairs import dedup_pairs, pairs_exhaustive, read_pairs
-
-if TYPE_CHECKING:
-    from ..cluster.engine import ClusterSpec
 
 logger = logging.getLogger("giftcli")
 
@@ -107,6 +104,21 @@ def match_pairs(
     return report
 
 
+class MatchRun(Protocol):
+    """What :func:`match` runs in the sinks it opened: :func:`match_pairs`, or a function
+    with its arguments (:mod:`giftcli.dispatch` gives the cluster's)."""
+
+    def __call__(
+        self,
+        source: FeatureSource,
+        pairs: list[Pair],
+        sinks: list[MatchSink],
+        config: MatchConfig | None,
+        device: torch.device | str,
+        progress: bool,
+    ) -> MatchReport: ...
+
+
 def match(
     features: Path | None,
     output: Path | None = None,
@@ -120,8 +132,7 @@ def match(
     device: torch.device | str = "auto",
     overwrite: bool = False,
     progress: bool = False,
-    cluster: ClusterSpec | str | None = None,
-    shard_size: int | None = None,
+    run: MatchRun = match_pairs,
 ) -> MatchReport:
     """Match image pairs of a features file (or of the features in ``colmap_db``) into a
     matches file (``output``), the database, or both; a rerun resumes.
@@ -137,9 +148,7 @@ def match(
         descriptor: refuse features made with another descriptor.
         device: where the distances are computed.
         overwrite: rematch every pair and replace ``output``.
-        cluster, shard_size: run on this Dask cluster (``local:N``, ``tcp://HOST:PORT``),
-            ``shard_size`` pairs a task; needs ``features``
-            (:func:`giftcli.cluster.driver.match_on_cluster`).
+        run: what matches the pairs into the opened outputs (default: this process).
 
     Returns:
         The report, with the outputs it wrote (``output``, ``database``).
@@ -152,8 +161,6 @@ def match(
         raise ValueError("give a features file, or a COLMAP database to match the features of")
     if output is None and colmap_db is None:
         raise ValueError("give an output: a matches file and/or a COLMAP database")
-    if cluster is not None and features is None:
-        raise ValueError("a cluster matches a features file: give features (gift extract -o)")
     if output is not None and features is not None and output.resolve() == features.resolve():
         raise MatchInputError(f"{output}: the matches would overwrite the features; choose another")
     device = resolve_device(device) if isinstance(device, str) else device
@@ -183,17 +190,6 @@ def match(
                 counts = {n: shapes[n][0] for p in pair_list for n in p}
                 sinks.append(ColmapMatchSink(colmap_db, counts, verification))
             opened.pop_all()
-        run = match_pairs
-        if cluster is not None:
-            from ..cluster.driver import match_on_cluster
-
-            run = functools.partial(
-                match_on_cluster,
-                cluster,
-                output or colmap_db,
-                overwrite=overwrite,
-                shard_size=shard_size,
-            )
         report = run(source, pair_list, sinks, config, device, progress)
     report.output, report.database = output, colmap_db
     return report

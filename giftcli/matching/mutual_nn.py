@@ -134,9 +134,3 @@ def mutual_nn_match(
     matches0[keep_np] = nn01.cpu().numpy()[keep_np]
     scores0[keep_np] = (1.0 - best01 / 4.0).clamp(0.0, 1.0).cpu().numpy()[keep_np]
     return matches0, scores0
-
-
-def matches0_to_pairs(matches0: np.ndarray) -> np.ndarray:
-    """(N0,) matches0 with -1 -> (M, 2) int64 ``[idx0, idx1]`` index pairs."""
-    idx0 = np.flatnonzero(matches0 >= 0)
-    return np.stack([idx0, matches0[idx0]], 1).astype(np.int64)

@@ -8,10 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ...matching.mutual_nn import matches0_to_pairs
 from ...runtime.atomic import prepare_output, remove_stale_temporaries, temporary_path
 from ...types import Features
-from ..hdf5 import MatchInputError
+from ..hdf5 import MatchInputError, matches0_to_pairs
 from ..staged_h5 import OutputMismatchError
 from .cameras import camera_from_image_size
 from .database import (

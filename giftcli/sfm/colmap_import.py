@@ -14,19 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ...matching.pairs import dedup_pairs, read_pairs
-from ...runtime.atomic import prepare_output, remove_stale_temporaries, temporary_path
-from ..hdf5 import H5FeatureSource, read_features, read_match_pairs, read_pair_matches
-from ..match_input import check_same_features, validate_match_input
-from ..staged_h5 import read_attrs
-from .cameras import DEFAULT_CAMERA_MODEL, cameras_for
-from .database import (
+from ..io.colmap.cameras import DEFAULT_CAMERA_MODEL, cameras_for
+from ..io.colmap.database import (
     to_colmap_keypoints,
     write_camera_and_rig,
     write_db_attrs,
     write_image_and_frame,
 )
-from .schema import (
+from ..io.colmap.schema import (
     DEFAULT_SCHEMA,
     ColmapError,
     remove_database,
@@ -34,7 +29,12 @@ from .schema import (
     resolve_schema,
     rewrite_as_schema3,
 )
-from .verification import VerificationOptions, verify_database
+from ..io.colmap.verification import VerificationOptions, verify_database
+from ..io.hdf5 import H5FeatureSource, read_features, read_match_pairs, read_pair_matches
+from ..io.match_input import check_same_features, validate_match_input
+from ..io.staged_h5 import read_attrs
+from ..matching.pairs import dedup_pairs, read_pairs
+from ..runtime.atomic import prepare_output, remove_stale_temporaries, temporary_path
 
 
 @dataclass

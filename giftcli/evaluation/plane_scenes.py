@@ -18,8 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..evaluation.ground_truth import PosedImage, pinhole, write_colmap_model
 from ..runtime.atomic import atomic_write_bytes
+from .ground_truth import PosedImage, pinhole, write_colmap_model
 
 
 @dataclass(frozen=True)
