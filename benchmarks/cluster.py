@@ -1,5 +1,5 @@
-"""``--cluster`` on one machine: images/s of one process against a local Dask cluster, and
-the driver's merge cost.
+"""``--cluster`` on one machine: images/s of one process against a local Dask cluster, the
+driver's merge cost, and a generated collection end to end.
 
 Run by ``make bench`` (``python benchmarks/cluster.py``). Throughput: whole ``gift
 extract`` processes over ``--images`` 480x360 photos, with their start-up (the cluster's
@@ -9,10 +9,20 @@ views; gift with the shipped weights (``--precision auto``), 1024 DoG keypoints.
 process computes with torch's threads (one per core); the cluster runs ``--workers``
 worker processes of one thread each. The two outputs are compared.
 
-Merge cost: the driver's merge of a finished shard of 1000 images (their features
-repeated) into a new features file and into a new COLMAP database, and of 1000 pairs'
-matches into a matches file, each with its sink's close (its final commit).
-docs/performance.md records a run.
+Merge cost: the driver's merge of finished shards, as the workers leave them, into new
+outputs (each sink's ``put_file`` per shard, then its close, the final commit): 1000
+images (the features above, repeated) in shards of 16 into a features file and into a
+COLMAP database, against a plain h5py copy of the same arrays into a fresh file; and
+``--pairs`` pairs' matches in shards of 500 into a matches file.
+
+End to end: generated collections of ``--collection`` sizes (320x240 views made from the
+training pool, four of each photo), each through ``gift extract --cluster`` (1024 DoG
+keypoints), retrieval pairs (K = ``--retrieval``, in this process), ``gift match
+--cluster`` and ``gift import-colmap``, with each stage's time; the cost per item from
+the difference of the two largest sizes (the start-ups cancel out), and from it the
+projection to ``--project`` images on 16, 64 and 256 one-core workers.
+``--end-to-end-only`` skips the rest; the default sizes run in a few minutes on 2 cores
+(``--collection 1000 3000`` for the large run). docs/performance.md records runs.
 """
 
 from __future__ import annotations
@@ -34,13 +44,14 @@ import h5py
 import numpy as np
 from speed import cpu_description
 
-from giftcli.cluster.merge import merge_features, merge_matches
+from giftcli.cluster.driver import EXTRACT_SHARD_SIZE, MATCH_SHARD_SIZE
 from giftcli.io.colmap.schema import schema_kept
 from giftcli.io.colmap.sinks import ColmapFeatureSink
 from giftcli.io.hdf5 import (
     H5FeatureSink,
     H5MatchSink,
     features_datasets,
+    iter_features,
     names_to_pair,
     read_features,
 )
@@ -48,21 +59,31 @@ from giftcli.io.images import read_image
 from giftcli.io.staged_h5 import list_h5_names, read_attrs
 from giftcli.matching.match_pairs import match_provenance
 from giftcli.matching.mutual_nn import MatchConfig, mutual_nn_match
+from giftcli.matching.pairs import make_pairs
+from giftcli.types import Pair
 
 ROOT = Path(__file__).resolve().parents[1]
-WALLPAPERS = ROOT / "data" / "train_images.txt"
+DATA = ROOT / "data"
+"""``make data``'s folder: ``train_images.txt`` names the training pool in ``wallpapers/``."""
 DEMO_VIEWS = ROOT / "benchmarks" / "demo_scene" / "images"
 SIZE = (480, 360)
 MERGED = 1000
 
 
-def write_photos(folder: Path, count: int) -> str:
+def pool(data: Path) -> list[Path]:
+    """The training pool's photos (none without ``make data``)."""
+    listing = data / "train_images.txt"
+    names = listing.read_text().split() if listing.is_file() else []
+    return [data / "wallpapers" / n for n in names if n]
+
+
+def write_photos(folder: Path, count: int, data: Path) -> str:
     """``count`` 480x360 photos into ``folder``; returns where they came from."""
     folder.mkdir(parents=True)
-    names = [n for n in WALLPAPERS.read_text().split() if n] if WALLPAPERS.is_file() else []
-    if len(names) >= count:
-        photos = [cv2.resize(read_image(ROOT / "data" / "wallpapers" / n), SIZE) for n in names]
-        source = f"the first {count} wallpapers of {WALLPAPERS.relative_to(ROOT)}"
+    photos = pool(data)
+    if len(photos) >= count:
+        photos = [cv2.resize(read_image(p), SIZE) for p in photos[:count]]
+        source = f"the first {count} wallpapers of data/train_images.txt"
     else:  # crops of the demo views at a grid of offsets
         views = [read_image(p) for p in sorted(DEMO_VIEWS.glob("*.jpg"))]
         offsets = [(x, y) for x in range(0, 161, 32) for y in range(0, 121, 40)]
@@ -109,69 +130,228 @@ def compare(path: Path, reference: Path) -> str:
     )
 
 
-def repeated_shard(features: Path, shard: Path) -> list[str]:
-    """A shard file of :data:`MERGED` images: the features of ``features`` repeated."""
-    names = list_h5_names(features)
-    merged = [f"{i:04d}.jpg" for i in range(MERGED)]
-    with h5py.File(shard, "w") as f:
-        for i, name in enumerate(merged):
+def write_shard(path: Path, groups: dict[str, dict[str, np.ndarray]], attrs: dict) -> None:
+    """A finished shard file as a worker leaves it (the output's layout)."""
+    with h5py.File(path, "w") as f:
+        f.attrs.update(attrs)
+        for name, datasets in groups.items():
             group = f.create_group(name)
-            datasets = features_datasets(read_features(features, names[i % len(names)]))
             for key, value in datasets.items():
                 group.create_dataset(key, data=value)
-    return merged
 
 
-def merge_costs(features: Path, tmp: Path) -> dict[str, float]:
-    """Seconds the driver takes to merge :data:`MERGED` images (or pairs) per output."""
+def feature_shards(features: Path, tmp: Path) -> list[tuple[Path, list[str]]]:
+    """:data:`MERGED` images (the features of ``features`` repeated) in shards of
+    ``EXTRACT_SHARD_SIZE``, as the cluster's extraction tasks leave them."""
+    names = list_h5_names(features)
+    datasets = [features_datasets(f) for _, f in iter_features(features, names)]
     attrs = read_attrs(features)
-    shard = tmp / "shard.h5"
-    names = repeated_shard(features, shard)
+    merged = [f"{i:05d}.jpg" for i in range(MERGED)]
+    shards = []
+    for start in range(0, MERGED, EXTRACT_SHARD_SIZE):
+        part = merged[start : start + EXTRACT_SHARD_SIZE]
+        path = tmp / f"features-{start:05d}.h5"
+        write_shard(path, {n: datasets[int(n[:5]) % len(datasets)] for n in part}, attrs)
+        shards.append((path, part))
+    return shards
+
+
+def match_shards(features: Path, tmp: Path, count: int) -> list[tuple[Path, list[Pair]]]:
+    """``count`` pairs of :data:`MERGED` images, each with the next ones (an image's
+    pairs together, as sequential, exhaustive and retrieval pairs come), their matches
+    those of the pairs of ``features`` repeated, in shards of ``MATCH_SHARD_SIZE``, as
+    the cluster's matching tasks leave them."""
+    names = list_h5_names(features)
+    descriptors = [f.descriptors for _, f in iter_features(features, names)]
+    matched = [mutual_nn_match(descriptors[i - 1], descriptors[i]) for i in range(len(names))]
+    images = [f"{i:05d}.jpg" for i in range(MERGED)]
+    per = -(-count // MERGED)
+    pairs = [(a, images[(i + d) % MERGED]) for i, a in enumerate(images) for d in range(1, per + 1)]
+    pairs = pairs[:count]
+    assert len(set(map(frozenset, pairs))) == count, "too many pairs for MERGED images"
+    attrs = match_provenance(read_attrs(features), MatchConfig())
+    shards = []
+    for start in range(0, count, MATCH_SHARD_SIZE):
+        part = pairs[start : start + MATCH_SHARD_SIZE]
+        groups = {}
+        for k, (name0, name1) in enumerate(part, start):
+            matches0, scores0 = matched[k % len(matched)]
+            groups[names_to_pair(name0, name1)] = {
+                "matches0": matches0.astype(np.int32),
+                "matching_scores0": scores0.astype(np.float32),
+            }
+        path = tmp / f"matches-{start:07d}.h5"
+        write_shard(path, groups, attrs)
+        shards.append((path, part))
+    return shards
+
+
+def plain_copy_seconds(shards: list[tuple[Path, list[str]]], out: Path) -> float:
+    """A plain h5py copy of the shards' arrays into a fresh file: each dataset read and
+    written with ``create_dataset``, no sync."""
+    start = time.perf_counter()
+    with h5py.File(out, "w") as dst:
+        for path, names in shards:
+            with h5py.File(path, "r") as src:
+                for name in names:
+                    group = dst.create_group(name)
+                    for key, value in src[name].items():
+                        group.create_dataset(key, data=value[()])
+    return time.perf_counter() - start
+
+
+def merge_costs(features: Path, tmp: Path, pairs: int) -> dict[str, tuple[float, int]]:
+    """``{what: (seconds, items)}``: the driver's merge of finished shards (``put_file``
+    of each, then the sink's close: its final commit) into each kind of output, and the
+    plain copy of the features shards' arrays (:func:`plain_copy_seconds`)."""
+    attrs = read_attrs(features)
+    shards = feature_shards(features, tmp)
     costs = {}
+    costs["plain h5py copy of the features"] = (
+        plain_copy_seconds(shards, tmp / "plain.h5"),
+        MERGED,
+    )
     start = time.perf_counter()
     sink = H5FeatureSink(tmp / "merged.h5", attrs)
-    merge_features(shard, names, sink)
+    for path, names in shards:
+        sink.put_file(path, names)
     sink.close()
-    costs["features file"] = time.perf_counter() - start
+    costs["features file"] = (time.perf_counter() - start, MERGED)
     database = tmp / "merged.db"
     start = time.perf_counter()
     with schema_kept(database) as schema:
         sink = ColmapFeatureSink(database, tmp / "no-images", attrs, schema=schema)
-        merge_features(shard, names, sink)
+        for path, names in shards:
+            sink.put_file(path, names)
         sink.close()
-    costs["COLMAP database"] = time.perf_counter() - start
-    pairs = [(names[i], names[i + 1]) for i in range(MERGED)[:-1]] + [(names[-1], names[0])]
-    with h5py.File(tmp / "pairs.h5", "w") as f:
-        for name0, name1 in pairs:
-            matches0, scores0 = mutual_nn_match(
-                read_features(shard, name0).descriptors, read_features(shard, name1).descriptors
-            )
-            group = f.create_group(names_to_pair(name0, name1))
-            group.create_dataset("matches0", data=matches0.astype(np.int32))
-            group.create_dataset("matching_scores0", data=scores0.astype(np.float32))
+    costs["COLMAP database (features)"] = (time.perf_counter() - start, MERGED)
+    shards = match_shards(features, tmp, pairs)
     start = time.perf_counter()
     sink = H5MatchSink(tmp / "matches.h5", match_provenance(attrs, MatchConfig()))
-    merge_matches(tmp / "pairs.h5", pairs, [sink])
+    for path, part in shards:
+        sink.put_file(path, part)
     sink.close()
-    costs["matches file (1000 pairs)"] = time.perf_counter() - start
+    costs["matches file"] = (time.perf_counter() - start, pairs)
     return costs
+
+
+def write_collection(folder: Path, count: int, data: Path, seed: int = 0) -> str:
+    """``count`` 320x240 views made from the training pool (``data/train_images.txt``),
+    four of each photo (random crops with a rotation up to 30 deg and a zoom up to 1.5x,
+    so that each view has true neighbours); the demo views where there is no pool."""
+    rng = np.random.default_rng(seed)
+    folder.mkdir(parents=True)
+    photos, source = pool(data), "the training pool"
+    if not photos:
+        photos, source = sorted(DEMO_VIEWS.glob("*.jpg")), "the demo views (no data/)"
+    photo, current = None, -1
+    for i in range(count):
+        if i // 4 != current:  # a new photo every 4 views
+            current = i // 4
+            photo = cv2.resize(read_image(photos[current % len(photos)]), (960, 720))
+        angle, zoom = rng.uniform(-30, 30), rng.uniform(1.0, 1.5)
+        centre = rng.uniform([320, 240], [640, 480])
+        warp = cv2.getRotationMatrix2D(tuple(centre), angle, zoom)
+        warp[:, 2] += np.array([160, 120]) - centre
+        view = cv2.warpAffine(photo, warp, (320, 240), flags=cv2.INTER_LINEAR)
+        cv2.imwrite(str(folder / f"{i:05d}.jpg"), cv2.cvtColor(view, cv2.COLOR_RGB2BGR))
+    return f"{count} 320x240 views of {source}, 4 per photo"
+
+
+def gift_seconds(*args: object) -> float:
+    """Wall time of one whole ``gift`` process."""
+    start = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "giftcli", *map(str, args), "-q"], check=True)
+    return time.perf_counter() - start
+
+
+def end_to_end(
+    tmp: Path, count: int, workers: int, k: int, data: Path
+) -> dict[str, tuple[float, int]]:
+    """``{stage: (seconds, items)}`` of a collection of ``count`` views through extract
+    (--cluster), retrieval pairs (in this process), match (--cluster) and import-colmap."""
+    images, out = tmp / f"views{count}", tmp / f"run{count}"
+    write_collection(images, count, data)
+    out.mkdir()
+    spec = ["--cluster", f"local:{workers}"]
+    stages = {}
+    extract = ["extract", images, "-o", out / "f.h5", "--max-keypoints", 1024, *spec]
+    stages["extract"] = (gift_seconds(*extract), count)
+    start = time.perf_counter()
+    pairs = make_pairs(out / "f.h5", out / "pairs.txt", retrieval=k)
+    stages[f"retrieval pairs (K = {k})"] = (time.perf_counter() - start, count)
+    match = ["match", out / "f.h5", "--pairs", out / "pairs.txt", "-o", out / "m.h5", *spec]
+    stages["match"] = (gift_seconds(*match), len(pairs))
+    imported = ["import-colmap", out / "f.h5", out / "m.h5", "--database", out / "db.db"]
+    stages["import-colmap (verification)"] = (gift_seconds(*imported), len(pairs))
+    return stages
+
+
+def print_end_to_end(sizes: list[int], runs: list[dict], workers: int, target: int, k: int):
+    """Each stage's time at each size, its cost per item from the difference of the two
+    largest (start-up left out), and the projection to ``target`` images."""
+    small, large = runs[-2], runs[-1]
+    print(f"  end to end, --cluster local:{workers}, {', '.join(map(str, sizes))} images:")
+    for stage in large:
+        times = ", ".join(f"{run[stage][0]:.1f} s ({run[stage][1]} items)" for run in runs)
+        (t0, n0), (t1, n1) = small[stage], large[stage]
+        per_item = (t1 - t0) / (n1 - n0) if n1 != n0 else t1 / n1
+        items = target * (k if stage in ("match", "import-colmap (verification)") else 1)
+        print(f"    {stage:<30} {times}; {per_item * 1e3:.2f} ms an item here")
+        if stage.startswith("retrieval"):
+            linear, square = t1 * target / n1, t1 * (target / n1) ** 2
+            print(
+                f"      -> {target} images: {linear / 3600:.2f} h if it stays linear, "
+                f"{square / 3600:.1f} h if it were all the exact search (quadratic)"
+            )
+        elif stage.startswith("import"):
+            print(f"      -> {items} pairs in one process: {items * per_item / 3600:.1f} h")
+        else:
+            for n in (16, 64, 256):  # workers of one core each, as here
+                hours = items * per_item * workers / n / 3600
+                print(f"      -> {items} items on {n} workers: {hours:.1f} h", end="")
+            print()
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--images", type=int, default=52, help="photos to extract (50+)")
     parser.add_argument("--workers", type=int, default=2, help="local cluster worker processes")
+    parser.add_argument("--pairs", type=int, default=20000, help="pairs merged into a matches file")
+    parser.add_argument(
+        "--collection",
+        type=int,
+        nargs="+",
+        default=[100, 200],
+        help="end-to-end runs on generated collections of these sizes (e.g. 1000 3000)",
+    )
+    parser.add_argument("--retrieval", type=int, default=20, help="K of the retrieval pairs")
+    parser.add_argument("--project", type=int, default=100_000, help="images to project to")
+    parser.add_argument("--end-to-end-only", action="store_true", help="skip the rest")
+    parser.add_argument("--data", type=Path, default=DATA, help="make data's folder")
     args = parser.parse_args()
+    if not args.end_to_end_only:
+        extraction_and_merge(args)
+    with tempfile.TemporaryDirectory() as tmp:
+        sizes = sorted(args.collection)
+        runs = [end_to_end(Path(tmp), n, args.workers, args.retrieval, args.data) for n in sizes]
+    print(f"cluster end to end: {write_collection.__doc__.split(chr(10))[0]}")
+    print(f"  CPU: {cpu_description()}, {os.cpu_count()} cores")
+    print_end_to_end(sizes, runs, args.workers, args.project, args.retrieval)
+
+
+def extraction_and_merge(args: argparse.Namespace) -> None:
+    """One process against the cluster on ``args.images`` photos, and the merge costs."""
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        source = write_photos(tmp / "images", args.images)
+        source = write_photos(tmp / "images", args.images, args.data)
         spec = f"local:{args.workers}"
         one = rates(tmp, "one", [])
         many = rates(tmp, "cluster", ["--cluster", spec])
         agreement = compare(tmp / "cluster.h5", tmp / "one.h5")
         precision = read_attrs(tmp / "one.h5")["precision"]
-        costs = merge_costs(tmp / "one.h5", tmp)
+        costs = merge_costs(tmp / "one.h5", tmp, args.pairs)
     print(
         f"cluster speed: gift extract of {args.images} photos ({source}), gift {precision}, "
         "1024 DoG keypoints, whole processes"
@@ -186,8 +366,18 @@ def main() -> None:
         f"{many[2] / one[2]:.2f}x after start-up"
     )
     print(f"  cluster vs 1 process: {agreement}")
-    for output, seconds in costs.items():
-        print(f"  merge of {MERGED} images into a {output}: {seconds:.2f} s")
+    plain = costs.pop("plain h5py copy of the features")[0]
+    print(
+        f"  plain h5py copy of {MERGED} images' arrays into a fresh file: {plain:.2f} s "
+        f"({MERGED / plain:.0f} images/s)"
+    )
+    for output, (seconds, items) in costs.items():
+        unit = "pairs" if output == "matches file" else "images"
+        print(
+            f"  merge of {items} {unit} into a {output}: {seconds:.2f} s "
+            f"({items / seconds:.0f} {unit}/s)"
+            + (f", {seconds / plain:.2f}x the plain copy" if output == "features file" else "")
+        )
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ import zlib
 from pathlib import Path
 
 import cv2
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -140,6 +141,33 @@ def has_only_colmap3_tables(path: Path) -> bool:
         and "type" not in tables["descriptors"]
         and "camera1" not in tables["two_view_geometries"]
     )
+
+
+def h5_contents(path: Path) -> dict[str, tuple]:
+    """Everything an HDF5 file holds, comparable with ``==``: ``{object path: (kind,
+    attributes, dtype, shape, bytes)}`` (datasets' dtype, shape and bytes; None for groups)."""
+
+    def plain(attrs) -> dict:
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in attrs.items()}
+
+    with h5py.File(path, "r") as f:
+        contents = {"/": ("group", plain(f.attrs), None, None, None)}
+
+        def visit(name: str, obj) -> None:
+            if isinstance(obj, h5py.Dataset):
+                data = obj[()]
+                contents[name] = (
+                    "dataset",
+                    plain(obj.attrs),
+                    data.dtype.str,
+                    data.shape,
+                    data.tobytes(),
+                )
+            else:
+                contents[name] = ("group", plain(obj.attrs), None, None, None)
+
+        f.visititems(visit)
+    return contents
 
 
 def write_image(path: Path, image: np.ndarray) -> Path:

@@ -1,5 +1,6 @@
 """``--cluster``: extraction and matching on a local Dask cluster of 2 workers give what
-a single-machine run gives, also when a worker or the driver is killed mid-run."""
+a single-machine run gives, also when a worker or the driver is killed mid-run; and on a
+cluster started the way a real one starts (``dask scheduler``, ``dask worker`` processes)."""
 
 from __future__ import annotations
 
@@ -9,18 +10,20 @@ import os
 import re
 import shutil
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import distributed
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import make_texture, write_bad_images, write_image
+from conftest import h5_contents, make_texture, write_bad_images, write_image
 
 from giftcli.cli import cli
 from giftcli.cluster.driver import extract_on_cluster, match_on_cluster
@@ -146,22 +149,23 @@ def test_local_cluster_extracts_and_matches_as_one_machine(
     gift("match", reference, "-o", one / "matches.h5", "--colmap-db", one / "db.db", "-q")
     gift(
         "extract", collection, "-o", two / "features.h5", "--colmap-db", two / "db.db",
-        *weights, *SETTINGS, "-q", "--cluster", "local:2",
+        *weights, *SETTINGS, "-q", "--cluster", "local:2", "--shard-size", 3,
     )  # fmt: skip
-    assert_same_features(two / "features.h5", reference)
+    assert h5_contents(two / "features.h5") == h5_contents(reference)  # (1 thread in both)
     gift(
         "match", two / "features.h5", "-o", two / "matches.h5", "--colmap-db", two / "db.db",
-        "-q", "--cluster", "local:2",
+        "-q", "--cluster", "local:2", "--shard-size", 7,
     )  # fmt: skip
-    names = list_h5_names(reference)
-    assert read_attrs(two / "matches.h5") == read_attrs(one / "matches.h5")
-    for i, name0 in enumerate(names):
-        for name1 in names[i + 1 :]:
-            got = read_matches(two / "matches.h5", name0, name1)
-            want = read_matches(one / "matches.h5", name0, name1)
-            np.testing.assert_array_equal(got[0], want[0])
-            np.testing.assert_allclose(got[1], want[1], atol=1e-6)
-    for table in ("cameras", "images", "keypoints", "matches", "two_view_geometries"):
+    assert len(list_h5_names(one / "matches.h5")) == 45
+    assert h5_contents(two / "matches.h5") == h5_contents(one / "matches.h5")
+    for table in (
+        "cameras",
+        "images",
+        "keypoints",
+        "descriptors",
+        "matches",
+        "two_view_geometries",
+    ):
         assert table_rows(two / "db.db", table) == table_rows(one / "db.db", table), table
     assert [len(r) for r in table_rows(one / "db.db", "images")] != []
     assert sorted(p.name for p in two.iterdir()) == ["db.db", "features.h5", "matches.h5"]
@@ -170,55 +174,33 @@ def test_local_cluster_extracts_and_matches_as_one_machine(
 # --- faults -------------------------------------------------------------------------------
 
 
-def test_a_killed_worker_loses_only_its_task(
-    cluster, collection, reference, random_weights_dir, tmp_path
-):
-    address, client = cluster
-    out = tmp_path / "features.h5"
+@contextlib.contextmanager
+def a_worker_killed_mid_run(client, output: Path) -> Iterator[list[int]]:
+    """Within the block (a run writing ``output``), a thread SIGKILLs a worker process
+    with a task once a first shard is finished (its record written); yields the list
+    that gets its pid."""
+    shards = output.with_name(output.name + ".shards")
     pids = client.run(os.getpid)  # {worker address: pid}
-    merged_at_kill: list[Path] = []
-
-    def kill_mid_run() -> None:  # a worker with a task, once a first shard is merged
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            merged = list(out.with_name("features.h5.staging").glob("*.npz"))
-            busy = [address for address, keys in client.processing().items() if keys]
-            if merged and busy:
-                merged_at_kill.extend(merged)
-                os.kill(pids[busy[0]], signal.SIGKILL)
-                return
-            time.sleep(0.005)
-
-    killer = threading.Thread(target=kill_mid_run)
-    killer.start()
-    report = extract_api(collection, out, random_weights_dir, ClusterSpec(address=address))
-    killer.join()
-    assert 0 < len(merged_at_kill) < len(list_h5_names(reference))
-    assert not set(pids.values()) <= set(client.run(os.getpid).values())  # one was replaced
-    assert report.failed == {}
-    assert_same_features(out, reference)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["features.h5"]
-
-
-def kill_a_busy_worker_once(client, shards: Path, pids: dict, killed: list) -> threading.Thread:
-    """A thread that SIGKILLs a worker with a task once the first shard of the run whose
-    shard folder is ``shards`` is finished (its record written), and puts its pid in
-    ``killed``."""
+    killed: list[int] = []
+    stop = threading.Event()
 
     def kill() -> None:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
+        while not stop.is_set():
             finished = [p for p in shards.glob("*.json") if p.name != "plan.json"]
-            busy = [address for address, keys in client.processing().items() if keys]
+            busy = [a for a, keys in client.processing().items() if keys and a in pids]
             if finished and busy:
                 killed.append(pids[busy[0]])
                 os.kill(pids[busy[0]], signal.SIGKILL)
                 return
             time.sleep(0.002)
 
-    thread = threading.Thread(target=kill)
-    thread.start()
-    return thread
+    killer = threading.Thread(target=kill)
+    killer.start()
+    try:
+        yield killed
+    finally:
+        stop.set()
+        killer.join()
 
 
 def assert_same_matches(path: Path, reference: Path, pairs: list) -> None:
@@ -230,21 +212,29 @@ def assert_same_matches(path: Path, reference: Path, pairs: list) -> None:
         np.testing.assert_array_equal(got[1], want[1])
 
 
+def test_a_killed_worker_loses_only_its_task(
+    cluster, collection, reference, random_weights_dir, tmp_path
+):
+    address, client = cluster
+    out = tmp_path / "features.h5"
+    with a_worker_killed_mid_run(client, out) as killed:
+        report = extract_api(collection, out, random_weights_dir, ClusterSpec(address=address))
+    assert len(killed) == 1 and killed[0] not in client.run(os.getpid).values()  # replaced
+    assert report.failed == {}
+    assert_same_features(out, reference)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["features.h5"]
+
+
 def test_a_killed_worker_loses_only_its_matching_task(cluster, reference, tmp_path):
     address, client = cluster
     one, out = tmp_path / "one.h5", tmp_path / "matches.h5"
     gift("match", reference, "-o", one, "-q")
     source = H5FeatureSource(reference)
     pairs = pairs_exhaustive(source.names())
-    pids = client.run(os.getpid)
-    killed: list[int] = []
-    killer = kill_a_busy_worker_once(client, out.with_name("matches.h5.shards"), pids, killed)
     sink = H5MatchSink(out, match_provenance(source.attrs, MatchConfig()))
-    spec = ClusterSpec(address=address)
-    try:
+    with a_worker_killed_mid_run(client, out) as killed:
+        spec = ClusterSpec(address=address)
         report = match_on_cluster(spec, out, source, pairs, [sink], shard_size=3)
-    finally:
-        killer.join()
     assert len(killed) == 1 and killed[0] not in client.run(os.getpid).values()
     assert report.done == len(pairs) == 45
     assert_same_matches(out, one, pairs)
@@ -263,7 +253,7 @@ def test_a_killed_driver_resumes_from_the_finished_shards(
     driver = subprocess.Popen([*args, "-q"], stderr=subprocess.PIPE)
     try:  # stopped once it merged a shard, killed once the workers finished two more
         deadline = time.monotonic() + 120
-        while not list(out.with_name("features.h5.staging").glob("*.npz")):
+        while not list(out.with_name("features.h5.staging").glob("*.h5")):
             assert driver.poll() is None and time.monotonic() < deadline
             time.sleep(0.005)
         driver.send_signal(signal.SIGSTOP)
@@ -395,3 +385,101 @@ def test_cluster_errors_are_one_line(monkeypatch, scene_matches, tmp_path):
     )
     assert result.exit_code == 1
     assert "Error: --cluster local:2: needs Dask" in result.output
+
+
+# --- a cluster of separate processes, started with Dask's command line ----------------
+
+DASK = Path(sys.executable).with_name("dask")
+START_TIMEOUT_S = 60
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ProcessCluster:
+    """A ``dask scheduler`` process and ``dask worker`` processes (one thread, no nanny:
+    a killed worker stays dead, as a lost machine does) on 127.0.0.1."""
+
+    def __init__(self, log: Path) -> None:
+        self.address = f"tcp://127.0.0.1:{free_port()}"
+        self.env = {
+            **os.environ,
+            "PYTHONPATH": str(Path(__file__).resolve().parents[1]),
+        }  # this checkout's giftcli
+        self.log = log.open("w")
+        self.processes: list[subprocess.Popen] = []
+        port = self.address.rsplit(":", 1)[1]
+        self._start("scheduler", "--host", "127.0.0.1", "--port", port, "--no-dashboard")
+        self.client = distributed.Client(self.address, timeout=f"{START_TIMEOUT_S}s")
+
+    def _start(self, *args: str) -> None:
+        self.processes.append(
+            subprocess.Popen(
+                [str(DASK), *args], env=self.env, stdout=self.log, stderr=subprocess.STDOUT
+            )
+        )
+
+    def start_worker(self) -> None:
+        count = len(self.client.scheduler_info()["workers"])
+        self._start(
+            "worker", self.address, "--nthreads", "1", "--no-nanny", "--no-dashboard",
+        )  # fmt: skip
+        self.client.wait_for_workers(count + 1, timeout=START_TIMEOUT_S)
+
+    def close(self) -> None:
+        self.client.close()
+        for process in reversed(self.processes):
+            process.terminate()
+        for process in self.processes:
+            try:
+                process.wait(10)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        self.log.close()
+
+
+@pytest.fixture(scope="module")
+def processes(tmp_path_factory):
+    saved = dict(os.environ)
+    cluster = ProcessCluster(tmp_path_factory.mktemp("dask") / "dask.log")
+    try:
+        cluster.start_worker()
+        cluster.start_worker()
+        yield cluster
+    finally:
+        cluster.close()
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+def run_gift_killing_a_worker(cluster: ProcessCluster, args: list, output: Path) -> None:
+    """Run ``gift ARGS --cluster ADDRESS`` as a process while a worker process is killed;
+    the killed one is replaced afterwards (a new machine joining)."""
+    command = [*GIFT, *map(str, args), "-q", "--cluster", cluster.address]
+    with a_worker_killed_mid_run(cluster.client, output) as killed:
+        result = subprocess.run(command, env=cluster.env, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert len(killed) == 1
+    assert killed[0] not in cluster.client.run(os.getpid).values()  # it is gone
+    assert len(cluster.client.scheduler_info()["workers"]) == 1
+    cluster.start_worker()
+
+
+def test_extract_and_match_on_dask_processes_with_a_worker_killed(
+    processes, collection, reference, random_weights_dir, tmp_path
+):
+    features, matches = tmp_path / "features.h5", tmp_path / "matches.h5"
+    extract = ["extract", collection, "-o", features, "--weights", random_weights_dir]
+    run_gift_killing_a_worker(processes, [*extract, *SETTINGS, "--shard-size", 2], features)
+    assert h5_contents(features) == h5_contents(reference)
+    one = tmp_path / "one.h5"
+    subprocess.run([*GIFT, "match", str(reference), "-o", str(one), "-q"], check=True)
+    run_gift_killing_a_worker(
+        processes, ["match", features, "-o", matches, "--shard-size", 3], matches
+    )
+    assert h5_contents(matches) == h5_contents(one)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["features.h5", "matches.h5", "one.h5"]

@@ -7,6 +7,7 @@ import itertools
 import h5py
 import numpy as np
 import pytest
+from conftest import h5_contents
 
 from giftcli.io import staged_h5
 from giftcli.io.hdf5 import features_datasets, names_to_pair, read_features, read_matches
@@ -81,6 +82,39 @@ def test_staged_work_survives_a_crash(tmp_path):
     resumed.close()
     assert list_h5_names(path) == ["a.jpg", "b/c.jpg", "d.jpg"]
     assert read_features(path, "b/c.jpg").keypoints.shape == (3, 2)
+
+
+def test_a_finished_file_is_staged_whole_and_committed_as_its_items(tmp_path):
+    items = {f"seq/{i}.jpg": fake_features(i + 1, seed=i) for i in range(4)}
+    items["blank.png"] = fake_features(0)
+    shard, one = tmp_path / "shard.h5", tmp_path / "one.h5"
+    write(shard, items)
+    write(one, {"x.jpg": fake_features(2, seed=9), **items})
+    path = tmp_path / "out.h5"
+    writer = StagedH5Writer(path, ATTRS)
+    writer.put("x.jpg", fake_features(2, seed=9))
+    writer.put_file(shard, list(items))
+    (staged,) = (tmp_path / "out.h5.staging").glob("*.h5")
+    assert staged.stat().st_ino == shard.stat().st_ino  # linked, not copied
+    del writer  # killed before a commit
+    shard.unlink()  # (the cluster's driver removes a merged shard's file)
+    resumed = StagedH5Writer(path, ATTRS)
+    assert resumed.done_names() == {"x.jpg", *items}
+    resumed.close()
+    assert h5_contents(path) == h5_contents(one)
+    assert not (tmp_path / "out.h5.staging").exists()
+
+
+def test_a_staged_file_joins_groups_the_output_has_and_replaces_its_items(tmp_path):
+    items = {n: fake_features(2, seed=i) for i, n in enumerate(["s/0.jpg", "s/1.jpg", "t/2.jpg"])}
+    write(tmp_path / "shard.h5", items)
+    write(tmp_path / "one.h5", {"s/9.jpg": fake_features(1), **items})
+    path = tmp_path / "out.h5"
+    write(path, {"s/9.jpg": fake_features(1), "s/0.jpg": fake_features(3, seed=7)})
+    writer = StagedH5Writer(path, ATTRS)
+    writer.put_file(tmp_path / "shard.h5", list(items))
+    writer.close()
+    assert h5_contents(path) == h5_contents(tmp_path / "one.h5")  # s/0.jpg replaced
 
 
 def test_torn_staging_write_is_ignored(tmp_path, monkeypatch):

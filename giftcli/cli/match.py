@@ -37,8 +37,22 @@ from .policy import logger, setup_logging, usage_error
     metavar="N",
     help="each image with the next N images in order (video)",
 )
+@click.option(
+    "--retrieval",
+    type=click.IntRange(min=1),
+    metavar="K",
+    help="each image with its K most similar images by a global descriptor (VLAD) of its "
+    "features; SOURCE must be a features file; with --sequential, both sets of pairs",
+)
 @quiet_option
-def pairs(source: Path, output: Path, exhaustive: bool, sequential: int | None, quiet: bool):
+def pairs(
+    source: Path,
+    output: Path,
+    exhaustive: bool,
+    sequential: int | None,
+    retrieval: int | None,
+    quiet: bool,
+):
     """Write a pairs file for the images of SOURCE.
 
     SOURCE is a folder of images, a features file, or a text list of image names
@@ -47,9 +61,9 @@ def pairs(source: Path, output: Path, exhaustive: bool, sequential: int | None, 
     from ..matching.pairs import make_pairs
 
     setup_logging(quiet)
-    if exhaustive and sequential:
-        usage_error("choose one of --exhaustive and --sequential N")
-    made = make_pairs(source, output, sequential=sequential)
+    if exhaustive and (sequential or retrieval):
+        usage_error("--exhaustive pairs every image already: drop --sequential / --retrieval")
+    made = make_pairs(source, output, sequential=sequential, retrieval=retrieval)
     count = len({n for pair in made for n in pair})
     logger.info("wrote %d pairs of %d images to %s", len(made), count, output)
 

@@ -3,8 +3,8 @@
 The driver (the ``gift`` process) cuts the work into shards of images or of pairs
 (:mod:`.shards`), runs one Dask task per shard (:mod:`.tasks`, with the descriptor sent
 to each worker once by :mod:`.workers`) and merges the finished shards, in plan order,
-into the outputs the user asked for (:mod:`.merge`), through the same sinks a
-single-machine run writes with. :mod:`.engine` connects to the cluster and schedules
+into the outputs the user asked for, through the same sinks a single-machine run
+writes with, a whole shard at a time. :mod:`.engine` connects to the cluster and schedules
 the shards; :mod:`.driver` puts it together for ``gift extract`` and ``gift match``.
 
 Each task writes its shard with :class:`giftcli.io.staged_h5.StagedH5Writer` (crash-safe, and

@@ -3,6 +3,13 @@
 Both take the sinks a single-machine run would write into (already opened, so the
 outputs' checks and locks are the usual ones) and end them the same way: closed after
 a complete run, aborted (keeping what is merged) after an error or an interrupt.
+
+The merge puts each finished shard into the sinks as a whole, in plan order (which
+fixes a COLMAP database's image ids): an HDF5 output stages the shard's file itself
+and copies its groups in at the next commit, a database writes it in one transaction
+(``put_file`` of the sinks). What the driver reports (images without keypoints,
+matches per pair) comes from the shard's record, so it never reads the arrays of an
+HDF5 shard.
 """
 
 from __future__ import annotations
@@ -20,7 +27,6 @@ from ..matching.mutual_nn import MatchConfig
 from ..matching.pairs import dedup_pairs
 from ..types import Descriptor, Detector, FeatureSink, MatchSink, Pair
 from .engine import ClusterError, ClusterSpec, require_dask, run_shards
-from .merge import merge_features, merge_matches
 from .shards import Shard, make_shards
 
 logger = logging.getLogger("giftcli")
@@ -81,10 +87,10 @@ def extract_on_cluster(
                 if name in failed:
                     report.failed[name] = failed[name]
                     logger.error("%s", failed[name])
-            merged = [n for n in shard.items if n not in failed]
-            empty = merge_features(data, merged, sink)
-            report.done.extend(merged)
-            for name in empty:
+            sink.put_file(data, record["stored"])  # (what the file holds, all of it)
+            report.done.extend(n for n in shard.items if n not in failed)
+            empty = set(record["empty"])
+            for name in (n for n in shard.items if n in empty):
                 report.empty.append(name)
                 logger.warning("%s: no keypoints found; stored empty arrays", image_dir / name)
 
@@ -149,7 +155,11 @@ def match_on_cluster(
         job = MatchJob(str(source.path.absolute()), attrs, config, torch.device(device).type)
 
         def merge(shard: Shard, record: dict, data: Path) -> None:
-            report.num_matches.extend(merge_matches(data, list(shard.items), sinks))
+            stored = [tuple(pair) for pair in record["pairs"]]  # what the file holds
+            for sink in sinks:
+                sink.put_file(data, stored)
+            counts = dict(zip(stored, record["num_matches"], strict=True))
+            report.num_matches.extend(counts[pair] for pair in shard.items)
             report.done += len(shard.items)
 
         shards = make_shards(pairs, shard_size or MATCH_SHARD_SIZE, done)

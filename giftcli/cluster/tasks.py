@@ -1,4 +1,6 @@
-"""The shard tasks that run on the workers: each writes its shard's files and record.
+"""The shard tasks that run on the workers: each writes its shard's files and record
+(which also says what the driver reports: images without keypoints, matches per pair,
+so that it merges the shard's file without reading it).
 
 They call the single-machine functions on the shard:
 :func:`giftcli.features.extraction.extract_features` (bad images recorded, not raised)
@@ -17,7 +19,7 @@ from typing import TypeVar
 
 from ..features.detectors import make_detector
 from ..features.extraction import extract_features, provenance
-from ..io.hdf5 import H5FeatureSink, H5FeatureSource, H5MatchSink
+from ..io.hdf5 import H5FeatureSink, H5FeatureSource, H5MatchSink, iter_matches0
 from ..matching.match_pairs import match_pairs
 from ..matching.mutual_nn import MatchConfig
 from ..runtime.output_lock import OutputBusyError
@@ -96,14 +98,17 @@ def extract_shard(job: ExtractJob, folder: Path, shard: Shard) -> None:
         files.listing,
         memory_budget=job.memory_budget,
     )
-    files.write_record({"failed": report.failed})
+    stored = [name for name in shard.items if name not in report.failed]  # in plan order
+    empty = [name for name, (count, _) in H5FeatureSource(files.data).shapes().items() if not count]
+    files.write_record({"failed": report.failed, "stored": stored, "empty": empty})
 
 
 def match_shard(job: MatchJob, folder: Path, shard: Shard) -> None:
-    """Match the shard's pairs into its files."""
+    """Match the shard's pairs into its files; the record holds them with each one's
+    number of matches."""
     files = ShardFiles(Path(folder), shard.id)
     sink = _when_free(lambda: H5MatchSink(files.data, job.attrs))
-    match_pairs(
-        H5FeatureSource(Path(job.features)), list(shard.items), [sink], job.config, job.device
-    )
-    files.write_record({})
+    pairs = list(shard.items)
+    match_pairs(H5FeatureSource(Path(job.features)), pairs, [sink], job.config, job.device)
+    counts = [int((m0 >= 0).sum()) for _, m0, _ in iter_matches0(files.data, pairs)]
+    files.write_record({"pairs": pairs, "num_matches": counts})

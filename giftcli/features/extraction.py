@@ -50,6 +50,11 @@ class TeeSink:
                 sink.put(name, features)
                 done.add(name)
 
+    def put_file(self, source: Path, names: list[str]) -> None:
+        for sink, done in zip(self.sinks, self._done, strict=True):
+            sink.put_file(source, names)  # (one that has some of them already keeps them)
+            done.update(names)
+
     def close(self) -> None:
         for s in self.sinks:
             s.close()

@@ -21,6 +21,7 @@ resumable.
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 
 import h5py
@@ -59,17 +60,33 @@ def read_features(path: Path, name: str) -> Features:
         NotInFileError: ``name`` is not in the file (a ``KeyError``).
         H5FileError: the file cannot be read.
     """
+    for _, features in iter_features(path, [name]):
+        return features
+    raise AssertionError("unreachable")
+
+
+def iter_features(path: Path, names: list[str]) -> Iterator[tuple[str, Features]]:
+    """``(name, features)`` of each of ``names`` from a features file opened once.
+
+    Raises:
+        NotInFileError: a name is not in the file (a ``KeyError``).
+        H5FileError: the file cannot be read.
+    """
     with open_h5(path) as f:
-        if name not in f:
-            raise NotInFileError(f"{path}: no features for image {name!r}")
-        g = f[name]
-        w, h = g["image_size"][()].astype(np.int64)
-        return Features(
-            keypoints=g["keypoints"][()].astype(np.float32),
-            descriptors=g["descriptors"][()].T.astype(np.float32),
-            scores=g["scores"][()].astype(np.float32),
-            image_size=(int(w), int(h)),
-        )
+        for name in names:
+            if name not in f:
+                raise NotInFileError(f"{path}: no features for image {name!r}")
+            g = f[name]
+            w, h = g["image_size"][()].astype(np.int64)
+            yield (
+                name,
+                Features(
+                    keypoints=g["keypoints"][()].astype(np.float32),
+                    descriptors=g["descriptors"][()].T.astype(np.float32),
+                    scores=g["scores"][()].astype(np.float32),
+                    image_size=(int(w), int(h)),
+                ),
+            )
 
 
 def features_datasets(features: Features) -> dict[str, np.ndarray]:
@@ -88,6 +105,22 @@ def matches0_to_pairs(matches0: np.ndarray) -> np.ndarray:
     """hloc's (N0,) ``matches0`` (-1 = none) as (M, 2) int64 ``[idx0, idx1]`` index pairs."""
     idx0 = np.flatnonzero(matches0 >= 0)
     return np.stack([idx0, matches0[idx0]], 1).astype(np.int64)
+
+
+def iter_matches0(path: Path, pairs: list[Pair]) -> Iterator[tuple[Pair, np.ndarray, np.ndarray]]:
+    """``(pair, matches0, matching_scores0)`` of each of ``pairs`` as a matches file
+    stores it (under ``names_to_pair(*pair)``, in that order), the file opened once.
+
+    Raises:
+        NotInFileError: a pair is not in the file in that order (a ``KeyError``).
+        H5FileError: the file cannot be read.
+    """
+    with open_h5(path) as f:
+        for pair in pairs:
+            key = names_to_pair(*pair)
+            if key not in f:
+                raise NotInFileError(f"{path}: no matches for pair {pair!r}")
+            yield pair, f[key]["matches0"][()], f[key]["matching_scores0"][()]
 
 
 def read_matches(path: Path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
@@ -222,6 +255,11 @@ class H5FeatureSink:
     def put(self, name: str, features: Features) -> None:
         self.writer.put(name, features_datasets(features))
 
+    def put_file(self, source: Path, names: list[str]) -> None:
+        """Put the images ``names``, all that the features file ``source`` (a finished
+        shard) holds, at once (:meth:`giftcli.io.staged_h5.StagedH5Writer.put_file`)."""
+        self.writer.put_file(source, names)
+
     def close(self) -> None:
         self.writer.close()
 
@@ -252,6 +290,14 @@ class H5MatchSink:
                 "matching_scores0": np.asarray(scores0, np.float32),
             },
         )
+
+    def put_file(self, source: Path, pairs: list[Pair]) -> None:
+        """Put the ``pairs``, all that the matches file ``source`` (a finished shard,
+        keyed as this sink keys them) holds, at once
+        (:meth:`giftcli.io.staged_h5.StagedH5Writer.put_file`)."""
+        keys = [names_to_pair(name0, name1) for name0, name1 in pairs]
+        self.writer.put_file(source, keys)
+        self._done.update(keys)
 
     def close(self) -> None:
         self.writer.close()

@@ -2,8 +2,11 @@
 resumable by :class:`StagedH5Writer` (features and matches files alike).
 
 Crash safety: items are first *staged*, each as its own atomically renamed ``.npz`` in
-``<output>.staging/``; a commit copies the old output to a temporary file, adds the
-staged items and atomically replaces the output. A kill at any moment leaves the output
+``<output>.staging/``, or many at once as an HDF5 file of the output's layout (a shard a
+cluster worker finished: :meth:`StagedH5Writer.put_file`, hard linked, not copied, where
+the filesystem allows); a commit copies the old output to a temporary file, adds the
+staged items (HDF5's own object copy for a staged file's groups) and atomically replaces
+the output. A kill at any moment leaves the output
 either as it was or complete, and a rerun commits what was staged. Commits come after
 ``commit_every`` items or half as many items as the output holds, whichever is more, so
 the copies cost time linear in the output's final size. A commit only ever adds items,
@@ -65,16 +68,65 @@ def open_h5(path: Path) -> h5py.File:
         raise H5FileError(f"{path}: {reason}") from e
 
 
+def _fsync(path: Path) -> None:
+    with open(path, "rb+") as f:
+        os.fsync(f.fileno())
+
+
+def _link_create_parents() -> h5py.h5p.PropLCID:
+    """A link-creation property list that makes missing parent groups."""
+    lcpl = h5py.h5p.create(h5py.h5p.LINK_CREATE)
+    lcpl.set_create_intermediate_group(True)
+    return lcpl
+
+
+def _copy_or_replace(src: h5py.File, dst: h5py.File, name: str, lcpl: h5py.h5p.PropLCID) -> int:
+    """Copy the group ``name`` (a path) of ``src`` with all it holds to the same path in
+    ``dst`` (HDF5's ``H5Ocopy``; ``lcpl`` makes the missing parent groups), replacing one
+    that is there; 1 if it is new, 0 if it replaced one."""
+    try:
+        h5py.h5o.copy(src.id, name.encode(), dst.id, name.encode(), lcpl=lcpl)
+        return 1
+    except RuntimeError:  # "destination object already exists" (or a real failure)
+        if name not in dst:
+            raise
+    del dst[name]
+    h5py.h5o.copy(src.id, name.encode(), dst.id, name.encode(), lcpl=lcpl)
+    return 0
+
+
+def _copy_items(src: h5py.File, dst: h5py.File, names: list[str], lcpl: h5py.h5p.PropLCID) -> int:
+    """Copy the items ``names``, all that ``src`` holds, to ``dst``: a top-level group
+    that ``dst`` lacks whole (one ``H5Ocopy`` for all its items), the others one by one
+    (:func:`_copy_or_replace`); returns how many are new in ``dst``."""
+    by_top: dict[str, list[str]] = {}
+    for name in names:
+        by_top.setdefault(name.partition("/")[0], []).append(name)
+    added = 0
+    for top, items in by_top.items():
+        if not dst.id.links.exists(top.encode()):
+            h5py.h5o.copy(src.id, top.encode(), dst.id, top.encode())
+            added += len(items)
+        else:
+            added += sum(_copy_or_replace(src, dst, name, lcpl) for name in items)
+    return added
+
+
+def _staged_names(staged: Path) -> list[str]:
+    """The names a file staged by :meth:`StagedH5Writer.put_file` brings."""
+    return json.loads(staged.with_suffix(".names").read_text())
+
+
 def list_h5_names(path: Path) -> list[str]:
     """Names of all groups that hold datasets (nested names returned whole), sorted."""
     names: set[str] = set()
 
-    def visit(_: str, obj: h5py.HLObject) -> None:
-        if isinstance(obj, h5py.Dataset):
-            names.add(obj.parent.name.strip("/"))
+    def visit(name: bytes, info: h5py.h5o.ObjInfo) -> None:  # no Python object per item
+        if info.type == h5py.h5o.TYPE_DATASET:
+            names.add(name.decode().rpartition("/")[0])
 
     with open_h5(path) as f:
-        f.visititems(visit)
+        h5py.h5o.visit(f.id, visit, info=True)
     return sorted(names)
 
 
@@ -194,7 +246,8 @@ class StagedH5Writer:
                 )
 
     def _staged(self) -> list[Path]:
-        return sorted(self.stage.glob("*.npz"))
+        """Staged items (``.npz``) and staged files of items (``.h5``), in commit order."""
+        return sorted([*self.stage.glob("*.npz"), *self.stage.glob("*.h5")])
 
     def _replaces_old(self) -> bool:
         """Whether a commit now would replace an older output by a fresh, partial one."""
@@ -206,6 +259,9 @@ class StagedH5Writer:
         if not self.fresh and self.path.exists():
             done.update(list_h5_names(self.path))
         for f in self._staged():
+            if f.suffix == ".h5":
+                done.update(_staged_names(f))
+                continue
             with np.load(f) as z:
                 done.add(str(z["__name__"]))
         return done
@@ -220,7 +276,29 @@ class StagedH5Writer:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, target)
-        self._since_commit += 1
+        self._staged_items(1)
+
+    def put_file(self, source: Path, names: list[str]) -> None:
+        """Stage ``source``, an HDF5 file of the output's layout that its writer finished
+        (synced) and whose items are ``names`` (all it holds), as durably as
+        :meth:`put`: the list of names, then ``source`` itself, hard linked (copied
+        where links cannot be made). Items the output holds already are replaced."""
+        source = Path(source)
+        digest = hashlib.sha1(str(source.absolute()).encode()).hexdigest()
+        target = self.stage / f"{digest}.h5"
+        atomic_write_text(target.with_suffix(".names"), json.dumps(list(names)))
+        tmp = self.stage / f"{digest}.h5.tmp"  # not "*.h5": a torn copy is never read
+        tmp.unlink(missing_ok=True)
+        try:
+            os.link(source, tmp)
+        except OSError:  # another filesystem, or one without hard links
+            shutil.copyfile(source, tmp)
+            _fsync(tmp)
+        os.replace(tmp, target)
+        self._staged_items(len(names))
+
+    def _staged_items(self, count: int) -> None:
+        self._since_commit += count
         due = self._since_commit >= max(self.commit_every, self._committed // 2)
         if due and not self._replaces_old():
             self.commit()
@@ -241,10 +319,15 @@ class StagedH5Writer:
         committed = self._committed if keep_old else 0
         if keep_old:
             shutil.copyfile(self.path, tmp)
+        lcpl = _link_create_parents()
         with h5py.File(tmp, "a" if keep_old else "w") as f:
             for key, value in self.attrs.items():
                 f.attrs[key] = value
             for sf in staged:
+                if sf.suffix == ".h5":
+                    with open_h5(sf) as src:
+                        committed += _copy_items(src, f, _staged_names(sf), lcpl)
+                    continue
                 with np.load(sf) as z:
                     name = str(z["__name__"])
                     if name in f:
@@ -255,13 +338,13 @@ class StagedH5Writer:
                     for key in z.files:
                         if key != "__name__":
                             group.create_dataset(key, data=z[key])
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
+        _fsync(tmp)
         os.replace(tmp, self.path)
         self.fresh, self._committed = False, committed
         self._write_meta()
         for sf in staged:
             sf.unlink()
+            sf.with_suffix(".names").unlink(missing_ok=True)
         self._since_commit = 0
 
     def close(self) -> None:
@@ -280,7 +363,7 @@ class StagedH5Writer:
         without ``overwrite`` to resume. Each case is logged as one warning.
         """
         try:
-            staged = len(self._staged())
+            staged = sum(len(_staged_names(f)) if f.suffix == ".h5" else 1 for f in self._staged())
             if staged and self._replaces_old():
                 logger.warning(
                     "%s: left as it was (--overwrite did not finish); %d new %s(s) staged "

@@ -17,6 +17,7 @@ from ..io.text_lists import read_lines, valid_name
 from ..runtime.atomic import atomic_write_text
 from ..runtime.errors import GiftError
 from ..types import Pair
+from .retrieval import pairs_retrieval
 
 
 class PairsError(GiftError, ValueError):
@@ -118,19 +119,38 @@ def read_pairs(path: Path) -> list[Pair]:
     return pairs
 
 
-def make_pairs(source: Path, output: Path, *, sequential: int | None = None) -> list[Pair]:
-    """Write the pairs file of ``gift pairs``: every pair of the images of ``source``, or
-    each image with the next ``sequential`` ones (video); returns the pairs written.
+def make_pairs(
+    source: Path,
+    output: Path,
+    *,
+    sequential: int | None = None,
+    retrieval: int | None = None,
+) -> list[Pair]:
+    """Write the pairs file of ``gift pairs``: every pair of the images of ``source``; or
+    each image with the next ``sequential`` ones (video), and/or with its ``retrieval``
+    most similar images (:func:`giftcli.matching.retrieval.pairs_retrieval`; the
+    sequential pairs first); returns the pairs written.
 
     Args:
         source: a folder of images, a features file or a text list of image names
-            (:func:`read_image_names`; its order is the order ``sequential`` follows).
+            (:func:`read_image_names`; its order is the order ``sequential`` follows);
+            a features file for ``retrieval``.
 
     Raises:
-        PairsError, ImageError, H5FileError: an unusable source, or names a pairs file
-            cannot hold.
+        PairsError, ImageError, H5FileError, RetrievalError: an unusable source, or
+            names a pairs file cannot hold.
     """
     names = read_image_names(source)
-    pairs = pairs_sequential(names, sequential) if sequential else pairs_exhaustive(names)
+    if not sequential and not retrieval:
+        pairs = pairs_exhaustive(names)
+    else:
+        pairs = pairs_sequential(names, sequential) if sequential else []
+        if retrieval:
+            if not h5py.is_hdf5(source):
+                raise PairsError(
+                    f"{source}: retrieval needs a features file (gift extract -o), "
+                    "not a folder or a list of images"
+                )
+            pairs += pairs_retrieval(source, retrieval, names)
     write_pairs(output, pairs)
     return dedup_pairs(pairs)

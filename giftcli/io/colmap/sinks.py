@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from ...runtime.atomic import prepare_output, remove_stale_temporaries, temporary_path
-from ...types import Features
-from ..hdf5 import MatchInputError, matches0_to_pairs
+from ...types import Features, Pair
+from ..hdf5 import MatchInputError, iter_features, iter_matches0, matches0_to_pairs
 from ..staged_h5 import OutputMismatchError
 from .cameras import camera_from_image_size
 from .database import (
@@ -93,22 +93,35 @@ class ColmapFeatureSink:
         import pycolmap
 
         with pycolmap.DatabaseTransaction(self.db):
-            image = self.db.read_image_with_name(name)
-            if image is not None and self.db.exists_keypoints(image.image_id):
-                return  # done before (a resumed run that also writes another sink)
-            if image is None:
-                w, h = features.image_size
-                camera = camera_from_image_size(w, h, image_path=self.image_dir / name)
-                image_id = write_image_and_frame(
-                    self.db, name, *write_camera_and_rig(self.db, camera)
-                )
-            else:
-                image_id = image.image_id
-            self.db.write_keypoints(image_id, to_colmap_keypoints(features.keypoints))
-            self.db.write_descriptors(
-                image_id, encode_descriptors(self.attrs["descriptor"], features.descriptors)
+            self.written += self._write(name, features)
+
+    def put_file(self, source: Path, names: list[str]) -> None:
+        """Put the images ``names`` of the features file ``source`` (a finished shard)
+        in one transaction."""
+        import pycolmap
+
+        with pycolmap.DatabaseTransaction(self.db):
+            written = sum(
+                self._write(name, features) for name, features in iter_features(source, names)
             )
-        self.written += 1
+        self.written += written
+
+    def _write(self, name: str, features: Features) -> int:
+        """Write one image's rows (inside a transaction); 0 if it has them already."""
+        image = self.db.read_image_with_name(name)
+        if image is not None and self.db.exists_keypoints(image.image_id):
+            return 0  # done before (a resumed run that also writes another sink)
+        if image is None:
+            w, h = features.image_size
+            camera = camera_from_image_size(w, h, image_path=self.image_dir / name)
+            image_id = write_image_and_frame(self.db, name, *write_camera_and_rig(self.db, camera))
+        else:
+            image_id = image.image_id
+        self.db.write_keypoints(image_id, to_colmap_keypoints(features.keypoints))
+        self.db.write_descriptors(
+            image_id, encode_descriptors(self.attrs["descriptor"], features.descriptors)
+        )
+        return 1
 
     def close(self) -> None:
         self.db.close()
@@ -182,6 +195,16 @@ class ColmapMatchSink:
         pairs = matches0_to_pairs(matches0).astype(np.uint32)
         self.db.write_matches(self.ids[name0], self.ids[name1], pairs)
         self.written += 1
+
+    def put_file(self, source: Path, pairs: list[Pair]) -> None:
+        """Put the ``pairs`` of the matches file ``source`` (a finished shard) that the
+        database lacks, in one transaction."""
+        import pycolmap
+
+        todo = [pair for pair in pairs if not self.is_done(*pair)]
+        with pycolmap.DatabaseTransaction(self.db):
+            for (name0, name1), matches0, scores0 in iter_matches0(source, todo):
+                self.put(name0, name1, matches0, scores0)
 
     def close(self) -> None:
         self.db.close()
