@@ -32,11 +32,13 @@ from giftcli.runtime.cpu_defaults import apply_cpu_runtime_defaults
 apply_cpu_runtime_defaults()  # before torch loads, as the `gift` command does
 
 import argparse
+import contextlib
 import os
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -68,6 +70,7 @@ DATA = ROOT / "data"
 DEMO_VIEWS = ROOT / "benchmarks" / "demo_scene" / "images"
 SIZE = (480, 360)
 MERGED = 1000
+PLAIN = f"plain h5py copy of {MERGED} images' arrays into a fresh file"
 
 
 def pool(data: Path) -> list[Path]:
@@ -186,10 +189,9 @@ def match_shards(features: Path, tmp: Path, count: int) -> list[tuple[Path, list
     return shards
 
 
-def plain_copy_seconds(shards: list[tuple[Path, list[str]]], out: Path) -> float:
+def plain_copy(shards: list[tuple[Path, list[str]]], out: Path) -> None:
     """A plain h5py copy of the shards' arrays into a fresh file: each dataset read and
     written with ``create_dataset``, no sync."""
-    start = time.perf_counter()
     with h5py.File(out, "w") as dst:
         for path, names in shards:
             with h5py.File(path, "r") as src:
@@ -197,42 +199,57 @@ def plain_copy_seconds(shards: list[tuple[Path, list[str]]], out: Path) -> float
                     group = dst.create_group(name)
                     for key, value in src[name].items():
                         group.create_dataset(key, data=value[()])
-    return time.perf_counter() - start
 
 
-def merge_costs(features: Path, tmp: Path, pairs: int) -> dict[str, tuple[float, int]]:
-    """``{what: (seconds, items)}``: the driver's merge of finished shards (``put_file``
-    of each, then the sink's close: its final commit) into each kind of output, and the
-    plain copy of the features shards' arrays (:func:`plain_copy_seconds`)."""
+@contextlib.contextmanager
+def timed(costs: dict, what: str, items: int) -> Iterator[None]:
+    """Put ``(wall seconds, CPU seconds of this process, items)`` of the block in
+    ``costs[what]`` (the CPU time tells this process's cost on a machine others share)."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    yield
+    costs[what] = (time.perf_counter() - wall, time.process_time() - cpu, items)
+
+
+def merge_costs(features: Path, tmp: Path, pairs: int) -> dict[str, tuple[float, float, int]]:
+    """:func:`timed` costs of the driver's merge of finished shards (``put_file`` of
+    each, then the sink's close: its final commit) into each kind of output, and of the
+    plain copy of the features shards' arrays (:func:`plain_copy`)."""
     attrs = read_attrs(features)
     shards = feature_shards(features, tmp)
-    costs = {}
-    costs["plain h5py copy of the features"] = (
-        plain_copy_seconds(shards, tmp / "plain.h5"),
-        MERGED,
-    )
-    start = time.perf_counter()
-    sink = H5FeatureSink(tmp / "merged.h5", attrs)
-    for path, names in shards:
-        sink.put_file(path, names)
-    sink.close()
-    costs["features file"] = (time.perf_counter() - start, MERGED)
-    database = tmp / "merged.db"
-    start = time.perf_counter()
-    with schema_kept(database) as schema:
-        sink = ColmapFeatureSink(database, tmp / "no-images", attrs, schema=schema)
+    costs: dict = {}
+    with timed(costs, PLAIN, MERGED):
+        plain_copy(shards, tmp / "plain.h5")
+    with timed(costs, "features file", MERGED):
+        sink = H5FeatureSink(tmp / "merged.h5", attrs)
         for path, names in shards:
             sink.put_file(path, names)
         sink.close()
-    costs["COLMAP database (features)"] = (time.perf_counter() - start, MERGED)
+    with timed(costs, "COLMAP database", MERGED), schema_kept(tmp / "merged.db") as schema:
+        sink = ColmapFeatureSink(tmp / "merged.db", tmp / "no-images", attrs, schema=schema)
+        for path, names in shards:
+            sink.put_file(path, names)
+        sink.close()
     shards = match_shards(features, tmp, pairs)
-    start = time.perf_counter()
-    sink = H5MatchSink(tmp / "matches.h5", match_provenance(attrs, MatchConfig()))
-    for path, part in shards:
-        sink.put_file(path, part)
-    sink.close()
-    costs["matches file"] = (time.perf_counter() - start, pairs)
+    with timed(costs, "matches file", pairs):
+        sink = H5MatchSink(tmp / "matches.h5", match_provenance(attrs, MatchConfig()))
+        for path, part in shards:
+            sink.put_file(path, part)
+        sink.close()
     return costs
+
+
+def print_merge_costs(costs: dict[str, tuple[float, float, int]]) -> None:
+    plain_wall, plain_cpu, _ = costs[PLAIN]
+    for what, (wall, cpu, items) in costs.items():
+        unit = "pairs" if what == "matches file" else "images"
+        into = "" if what == PLAIN else f"merge of {items} {unit} into a "
+        line = (
+            f"  {into}{what}: {wall:.2f} s ({items / wall:.0f} {unit}/s), "
+            f"CPU {cpu:.2f} s ({items / cpu:.0f} {unit}/CPU-s)"
+        )
+        if what == "features file":
+            line += f"; {wall / plain_wall:.2f}x the plain copy ({cpu / plain_cpu:.2f}x in CPU)"
+        print(line)
 
 
 def write_collection(folder: Path, count: int, data: Path, seed: int = 0) -> str:
@@ -329,7 +346,17 @@ def main() -> None:
     parser.add_argument("--project", type=int, default=100_000, help="images to project to")
     parser.add_argument("--end-to-end-only", action="store_true", help="skip the rest")
     parser.add_argument("--data", type=Path, default=DATA, help="make data's folder")
+    parser.add_argument(
+        "--merge-only", type=Path, metavar="FEATURES", help="only the merge, of these features"
+    )
     args = parser.parse_args()
+    if args.merge_only:
+        with tempfile.TemporaryDirectory() as tmp:
+            costs = merge_costs(args.merge_only, Path(tmp), args.pairs)
+        print(f"cluster merge of shards made from {args.merge_only}")
+        print(f"  CPU: {cpu_description()}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}")
+        print_merge_costs(costs)
+        return
     if not args.end_to_end_only:
         extraction_and_merge(args)
     with tempfile.TemporaryDirectory() as tmp:
@@ -366,18 +393,7 @@ def extraction_and_merge(args: argparse.Namespace) -> None:
         f"{many[2] / one[2]:.2f}x after start-up"
     )
     print(f"  cluster vs 1 process: {agreement}")
-    plain = costs.pop("plain h5py copy of the features")[0]
-    print(
-        f"  plain h5py copy of {MERGED} images' arrays into a fresh file: {plain:.2f} s "
-        f"({MERGED / plain:.0f} images/s)"
-    )
-    for output, (seconds, items) in costs.items():
-        unit = "pairs" if output == "matches file" else "images"
-        print(
-            f"  merge of {items} {unit} into a {output}: {seconds:.2f} s "
-            f"({items / seconds:.0f} {unit}/s)"
-            + (f", {seconds / plain:.2f}x the plain copy" if output == "features file" else "")
-        )
+    print_merge_costs(costs)
 
 
 if __name__ == "__main__":

@@ -390,7 +390,9 @@ def test_cluster_errors_are_one_line(monkeypatch, scene_matches, tmp_path):
 # --- a cluster of separate processes, started with Dask's command line ----------------
 
 DASK = Path(sys.executable).with_name("dask")
-START_TIMEOUT_S = 60
+START_TIMEOUT_S = 600
+"""A limit for a worker process to join (seconds): their start-up, torch imported, is
+slow on a busy machine."""
 
 
 def free_port() -> int:
