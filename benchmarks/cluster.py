@@ -252,15 +252,13 @@ def print_merge_costs(costs: dict[str, tuple[float, float, int]]) -> None:
         print(line)
 
 
-def write_collection(folder: Path, count: int, data: Path, seed: int = 0) -> str:
+def write_collection(folder: Path, count: int, data: Path, seed: int = 0) -> None:
     """``count`` 320x240 views made from the training pool (``data/train_images.txt``),
     four of each photo (random crops with a rotation up to 30 deg and a zoom up to 1.5x,
     so that each view has true neighbours); the demo views where there is no pool."""
     rng = np.random.default_rng(seed)
     folder.mkdir(parents=True)
-    photos, source = pool(data), "the training pool"
-    if not photos:
-        photos, source = sorted(DEMO_VIEWS.glob("*.jpg")), "the demo views (no data/)"
+    photos = pool(data) or sorted(DEMO_VIEWS.glob("*.jpg"))
     photo, current = None, -1
     for i in range(count):
         if i // 4 != current:  # a new photo every 4 views
@@ -272,7 +270,6 @@ def write_collection(folder: Path, count: int, data: Path, seed: int = 0) -> str
         warp[:, 2] += np.array([160, 120]) - centre
         view = cv2.warpAffine(photo, warp, (320, 240), flags=cv2.INTER_LINEAR)
         cv2.imwrite(str(folder / f"{i:05d}.jpg"), cv2.cvtColor(view, cv2.COLOR_RGB2BGR))
-    return f"{count} 320x240 views of {source}, 4 per photo"
 
 
 def gift_seconds(*args: object) -> float:
@@ -314,6 +311,9 @@ def print_end_to_end(sizes: list[int], runs: list[dict], workers: int, target: i
         (t0, n0), (t1, n1) = small[stage], large[stage]
         per_item = (t1 - t0) / (n1 - n0) if n1 != n0 else t1 / n1
         items = target * (k if stage in ("match", "import-colmap (verification)") else 1)
+        if per_item <= 0:
+            print(f"    {stage:<30} {times}; the larger run was faster: no projection")
+            continue
         print(f"    {stage:<30} {times}; {per_item * 1e3:.2f} ms an item here")
         if stage.startswith("retrieval"):
             linear, square = t1 * target / n1, t1 * (target / n1) ** 2
@@ -324,10 +324,12 @@ def print_end_to_end(sizes: list[int], runs: list[dict], workers: int, target: i
         elif stage.startswith("import"):
             print(f"      -> {items} pairs in one process: {items * per_item / 3600:.1f} h")
         else:
-            for n in (16, 64, 256):  # workers of one core each, as here
-                hours = items * per_item * workers / n / 3600
-                print(f"      -> {items} items on {n} workers: {hours:.1f} h", end="")
-            print()
+            hours = [items * per_item * workers / n / 3600 for n in (16, 64, 256)]
+            print(
+                f"      -> {items} items on 16 / 64 / 256 one-core workers: "
+                + " / ".join(f"{h:.1f}" for h in hours)
+                + " h"
+            )
 
 
 def main() -> None:
@@ -362,7 +364,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         sizes = sorted(args.collection)
         runs = [end_to_end(Path(tmp), n, args.workers, args.retrieval, args.data) for n in sizes]
-    print(f"cluster end to end: {write_collection.__doc__.split(chr(10))[0]}")
+    print("cluster end to end: 320x240 views of the training pool (of the demo views without")
+    print("  data/), 4 of each photo, 1024 DoG keypoints, the shipped weights")
     print(f"  CPU: {cpu_description()}, {os.cpu_count()} cores")
     print_end_to_end(sizes, runs, args.workers, args.project, args.retrieval)
 
