@@ -9,7 +9,7 @@ rerender is the same; kept while the recipe is unchanged):
 
 - ``zoom4x``: the back wall with panels, a floor strip and a side wall of
   :func:`zoom_quads`, from 12 distances between 1.5 and 6 m: pairs differ by 1.1-4x in scale;
-- ``roll360``: the room corner of :func:`giftcli.data.plane_scenes.room_corner_quads` from an
+- ``roll360``: the room corner of :func:`giftcli.evaluation.plane_scenes.room_corner_quads` from an
   arc of cameras rolled by multiples of the golden angle (137.5 deg): pairs differ by any
   in-plane rotation;
 - ``view60``: the room corner closed by a right wall, from 12 upright cameras on a circle
@@ -40,14 +40,14 @@ import numpy as np
 
 from giftcli import __version__
 from giftcli.cli.policy import fail, setup_logging
-from giftcli.data.plane_scenes import (
+from giftcli.evaluation.ground_truth import PosedImage, pinhole
+from giftcli.evaluation.plane_scenes import (
     TexturedQuad,
     look_at,
     orbit_cameras,
     room_corner_quads,
     write_posed_scene,
 )
-from giftcli.evaluation.ground_truth import PosedImage, pinhole
 from giftcli.evaluation.pose_eval import PoseEvalConfig, evaluate_poses
 from giftcli.features.descriptors import DESCRIPTORS, load_descriptor
 from giftcli.features.detectors import DETECTORS

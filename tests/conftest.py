@@ -10,6 +10,7 @@ import zlib
 from pathlib import Path
 
 import cv2
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -151,6 +152,33 @@ def has_only_colmap3_tables(path: Path) -> bool:
     )
 
 
+def h5_contents(path: Path) -> dict[str, tuple]:
+    """Everything an HDF5 file holds, comparable with ``==``: ``{object path: (kind,
+    attributes, dtype, shape, bytes)}`` (datasets' dtype, shape and bytes; None for groups)."""
+
+    def plain(attrs) -> dict:
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in attrs.items()}
+
+    with h5py.File(path, "r") as f:
+        contents = {"/": ("group", plain(f.attrs), None, None, None)}
+
+        def visit(name: str, obj) -> None:
+            if isinstance(obj, h5py.Dataset):
+                data = obj[()]
+                contents[name] = (
+                    "dataset",
+                    plain(obj.attrs),
+                    data.dtype.str,
+                    data.shape,
+                    data.tobytes(),
+                )
+            else:
+                contents[name] = ("group", plain(obj.attrs), None, None, None)
+
+        f.visititems(visit)
+    return contents
+
+
 def write_image(path: Path, image: np.ndarray) -> Path:
     """Write an (H, W, 3) RGB uint8 image (format from the suffix), creating folders."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -229,8 +257,8 @@ def texture() -> np.ndarray:
 def posed_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A posed sequence: 5 rendered 320x240 views of textured planes (``images/*.png``)
     with their exact cameras as a COLMAP text model (``sparse/``)."""
-    from giftcli.data.plane_scenes import orbit_cameras, render_view, room_corner_quads
     from giftcli.evaluation.ground_truth import write_colmap_model
+    from giftcli.evaluation.plane_scenes import orbit_cameras, render_view, room_corner_quads
 
     root = tmp_path_factory.mktemp("scene") / "planes"
     (root / "images").mkdir(parents=True)
