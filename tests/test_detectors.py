@@ -88,7 +88,7 @@ def test_make_detector_builds_from_the_registry_with_every_setting_in_its_config
     assert (
         make_detector("grid", grid_size=8.0).detect(np.zeros((32, 32, 3), np.uint8)).sizes[0] == 8
     )
-    with pytest.raises(ValueError, match=r"unknown detector 'harris'.*\['dog', 'grid'\]"):
+    with pytest.raises(ValueError, match=r"unknown detector 'harris'.*\['dog', 'grid', 'xfeat'\]"):
         make_detector("harris")
     with pytest.raises(ValueError, match="grid step"):
         GridDetector(step=0)
