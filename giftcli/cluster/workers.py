@@ -32,11 +32,11 @@ from ..features.descriptors import (
     load_descriptor,
 )
 from ..model.weights import (
-    READINGS,
     XFEAT,
     WeightsError,
     backbone_dir,
     read_manifest,
+    stored_name,
     weights_dir,
 )
 from .engine import ClusterError
@@ -89,9 +89,10 @@ class DescriptorPlugin(WorkerPlugin):
             WeightsError: the weights file changed since the driver loaded it.
         """
         directory = weights or weights_dir()
+        own_name = stored_name(descriptor.name)
         needed: dict[str, Path] = {}
         if isinstance(descriptor, LearnedDescriptor):
-            needed[READINGS.get(descriptor.name, (descriptor.name,))[0]] = directory
+            needed[own_name] = directory
             if descriptor.model.settings.pretrained_backbone:
                 needed[XFEAT] = backbone_dir(directory)
         elif isinstance(descriptor, XFeatDescriptor):
@@ -100,7 +101,7 @@ class DescriptorPlugin(WorkerPlugin):
         for name, folder in needed.items():
             entry = read_manifest(folder)[name]
             files[name] = (entry, (folder / entry["file"]).read_bytes())
-        own = files.get(READINGS.get(descriptor.name, (descriptor.name,))[0])
+        own = files.get(own_name)
         if own is not None and hashlib.sha256(own[1]).hexdigest() != descriptor.sha256:
             path = directory / own[0]["file"]
             raise WeightsError(f"{path}: changed since it was loaded; run the command again")

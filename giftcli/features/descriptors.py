@@ -143,8 +143,8 @@ class XFeatDescriptor:
             return np.zeros((0, self.dim), np.float32)
         resized, rx, ry = xfeat_input(image, self.device)
         fmap = self.net.descriptor_map(self.net.normalize_input(resized))
-        xy = torch.from_numpy(keypoints.xy).to(self.device) / torch.tensor([rx, ry])
-        return sample_descriptors(fmap, xy.float()).cpu().numpy().astype(np.float32)
+        xy = torch.from_numpy(keypoints.xy / np.float32([rx, ry])).to(self.device)
+        return sample_descriptors(fmap, xy).cpu().numpy().astype(np.float32)
 
 
 AnyDescriptor = LearnedDescriptor | XFeatDescriptor | SIFTDescriptor
