@@ -34,7 +34,9 @@ from giftcli.io.hdf5 import H5FeatureSink, read_features
 from giftcli.io.images import ImageError, list_images, read_image, resized_size
 from giftcli.io.staged_h5 import list_h5_names, read_attrs
 from giftcli.matching import match_pairs as match_features
+from giftcli.runtime.interrupts import sticky_interrupts
 from giftcli.runtime.output_lock import OutputBusyError, OutputLock
+from giftcli.runtime.progress import progress_bar
 
 GIFT = [sys.executable, "-m", "giftcli"]
 SIFT = ["--descriptor", "sift", "--max-keypoints", "40", "-q"]
@@ -752,3 +754,25 @@ def test_a_rerun_with_nothing_to_do_rewrites_nothing(tmp_path):
     assert gift("match", feats, "-o", matches, "-q").exit_code == 0
     assert {p: (p.stat().st_ino, p.stat().st_mtime_ns) for p in before} == before
     assert litter(feats) == [] and litter(matches) == []
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_ctrl_c_swallowed_by_a_finaliser_surfaces_at_the_next_step():
+    class SignalsOnCollection:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(10_000):  # the handler runs here, and its exception is ignored
+                pass
+
+    seen = []
+    with (
+        sticky_interrupts(),
+        pytest.raises(KeyboardInterrupt),
+        progress_bar(range(5), "steps", enabled=False) as steps,
+    ):
+        for step in steps:
+            seen.append(step)
+            if step == 1:
+                SignalsOnCollection()  # collected at once
+    assert seen == [0, 1]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

@@ -21,6 +21,7 @@ from typing import NoReturn
 import click
 
 from ..runtime.errors import GiftError
+from ..runtime.interrupts import sticky_interrupts
 
 logger = logging.getLogger("giftcli")
 
@@ -49,7 +50,8 @@ class GiftGroup(click.Group):
     def invoke(self, ctx: click.Context):
         debug = ctx.params.get("debug", False)
         try:
-            return super().invoke(ctx)
+            with sticky_interrupts():
+                return super().invoke(ctx)
         except GiftError as e:
             if debug:
                 raise

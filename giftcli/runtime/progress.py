@@ -1,4 +1,5 @@
-"""Progress bars on stderr that a ``--quiet`` switch turns off."""
+"""Progress bars on stderr that a ``--quiet`` switch turns off; each step is also where
+a swallowed Ctrl-C surfaces (:mod:`giftcli.runtime.interrupts`)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ from typing import TypeVar
 
 import click
 
+from .interrupts import raise_if_interrupted
+
 T = TypeVar("T")
 
 
@@ -16,9 +19,15 @@ T = TypeVar("T")
 def progress_bar(items: Iterable[T], label: str, enabled: bool = True) -> Iterator[Iterable[T]]:
     """A click progress bar over ``items`` (or the bare iterable when disabled)."""
     if not enabled:
-        yield items
+        yield _checked(items)
         return
     with click.progressbar(
         items, label=label, file=sys.stderr, show_pos=True, show_eta=True
     ) as bar:
-        yield bar
+        yield _checked(bar)
+
+
+def _checked(items: Iterable[T]) -> Iterator[T]:
+    for item in items:
+        raise_if_interrupted()
+        yield item
