@@ -1,9 +1,9 @@
 """Retrieval pairs (``gift pairs --retrieval K``) against exhaustive pairs on the posed scenes
 and the demo scene.
 
-The 24 images of the demo scene and of the two posed scenes of
-``benchmarks/posed_scenes.py`` (``zoom``, ``rolled``: rendered from ``make data``'s
-wallpapers) make one unordered collection. gift-dw features (DoG, 2048 keypoints, as
+The 8 images of the demo scene and the 36 of the three posed scenes of
+``benchmarks/posed_scenes.py`` (``zoom4x``, ``roll360``, ``view60``: rendered from ``make
+data``'s wallpapers) make one unordered collection. gift-dw features (DoG, 2048 keypoints, as
 ``benchmarks/demo.py``), every pair matched and verified by COLMAP (``import_colmap``):
 the pairs with 100 or more verified matches are the ones retrieval must find. For K = 20
 (the bar) and smaller K, the share of them among the retrieval pairs, and the images
@@ -40,7 +40,7 @@ KS = (20, 5, 3)
 
 
 def collection(folder: Path, scenes: Path, data: Path) -> Path:
-    """The images of the three scenes as ``SCENE/NAME`` links in ``folder`` (the posed
+    """The images of the four scenes as ``SCENE/NAME`` links in ``folder`` (the posed
     scenes rendered into ``scenes`` from the wallpapers in ``data``, if there)."""
     sources = {"demo": DEMO}
     if data.is_dir():

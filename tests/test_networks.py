@@ -153,6 +153,27 @@ def test_embedder_shape_unit_norm_batch_independent(cyclic):
     torch.testing.assert_close(out, pieces, atol=1e-6, rtol=0)
 
 
+def test_embedder_centre_share_splits_the_cosine_between_centre_and_embedding():
+    torch.manual_seed(0)
+    plain = BilinearGroupEmbedder(64).eval()
+    shared = BilinearGroupEmbedder(64, centre_share=0.3).eval()
+    shared.load_state_dict(plain.state_dict())
+    feats = torch.randn(6, 64, 5, 5)
+    with torch.no_grad():
+        out, embedded = shared(feats), plain(feats)
+    assert out.shape == (6, 64 + 128) and shared.out_dim == 192
+    torch.testing.assert_close(out.norm(dim=1), torch.ones(6))
+    centre = l2_normalize(feats[:, :, 0, 2], 1)  # first scale, middle rotation
+    expected = 0.3 * centre @ centre.T + 0.7 * embedded @ embedded.T
+    torch.testing.assert_close(out @ out.T, expected, atol=1e-5, rtol=0)
+    moved = feats.clone()
+    moved[:, :, 1:, :] = torch.randn(6, 64, 4, 5)  # elsewhere: the centre part stays
+    with torch.no_grad():
+        torch.testing.assert_close(shared(moved)[:, :64], out[:, :64])
+    with pytest.raises(ValueError, match="centre_share"):
+        BilinearGroupEmbedder(centre_share=1.0)
+
+
 def test_gift_describe(random_weights_dir, texture):
     model, _ = load_model("gift", directory=random_weights_dir)
     rng = np.random.default_rng(0)

@@ -206,6 +206,14 @@ def test_train_refuses_window_options_for_fixed_windows(train_images, tmp_path, 
     assert not run.exists() and not (tmp_path / "w.pt").exists()
 
 
+def test_train_refuses_a_centre_share_for_a_model_without_embedder(train_images, tmp_path) -> None:
+    args = [str(train_images), "-o", str(tmp_path / "w.pt"), "--model", "vcnn"]
+    result = CliRunner().invoke(cli, ["train", *args, "--centre-share", "0.5", *TINY])
+    assert result.exit_code == 2, result.output
+    assert "--model vcnn: vcnn has no group embedder" in result.output
+    assert not (tmp_path / "w.pt").exists()
+
+
 @pytest.mark.parametrize("sizes", ["2", "3,2", "a,b", "0,4"])
 def test_train_refuses_bad_window_sizes(train_images, tmp_path, sizes) -> None:
     args = [str(train_images), "-o", str(tmp_path / "w.pt"), "--model", "gift-dw"]

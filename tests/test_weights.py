@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +55,20 @@ def test_register_and_load_round_trip(tmp_path):
     assert loaded.settings == ARCHITECTURES["gift-r"]
     for key, value in model.state_dict().items():
         torch.testing.assert_close(loaded.state_dict()[key], value, rtol=0, atol=0)
+    image, kp = make_texture(64, 96), np.array([[30.0, 40.0], [70.0, 20.0]])
+    np.testing.assert_array_equal(loaded.describe(image, kp), model.eval().describe(image, kp))
+
+
+def test_a_centre_share_is_stored_and_loaded(tmp_path):
+    settings = replace(ARCHITECTURES["gift-dw"], centre_share=0.25)
+    torch.manual_seed(5)
+    model = build_model(settings)
+    path = tmp_path / "gift-dw.pt"
+    register_weights("gift-dw", model, path)
+    assert read_manifest(tmp_path)["gift-dw"]["settings"]["centre_share"] == 0.25
+    assert "centre_share" not in ARCHITECTURES["gift-dw"].to_dict()  # older manifests
+    loaded, _ = load_model("gift-dw", directory=tmp_path)
+    assert loaded.settings == settings and loaded.dim == 32 + 128
     image, kp = make_texture(64, 96), np.array([[30.0, 40.0], [70.0, 20.0]])
     np.testing.assert_array_equal(loaded.describe(image, kp), model.eval().describe(image, kp))
 

@@ -144,6 +144,14 @@ from .policy import fail, logger, setup_logging, usage_error
     "sharp as a photo at that scale) [default: the architecture's, cumulative]",
 )
 @click.option(
+    "--centre-share",
+    type=click.FloatRange(min=0.0, max=1.0, max_open=True),
+    default=None,
+    help="gift models: share of the descriptor's similarity given to the backbone's own "
+    "feature at each keypoint's group element, beside the group embedding (0: the "
+    "embedding alone) [default: the architecture's]",
+)
+@click.option(
     "--window-sizes",
     type=str,
     default=None,
@@ -184,6 +192,7 @@ def train(
     window_scale_step: float | None,
     window_blur: str | None,
     window_depth: int | None,
+    centre_share: float | None,
     window_sizes: str | None,
     device: str,
     precision: str,
@@ -225,6 +234,7 @@ def train(
         window_scale_step=window_scale_step,
         window_blur=window_blur,
         window_depth=window_depth,
+        centre_share=centre_share,
         precision=resolve_precision(precision, resolve_device(device)),
         sample=SampleConfig(
             width=width,

@@ -33,7 +33,9 @@ class ModelSettings:
     (giftcli/model/group_windows.py). ``backbone`` is the network run on every warp:
     ``"cnn"``, gift's own vanilla CNN (``cnn_channels``, ``cnn_pool_after``, trained by
     stage 1), or ``"xfeat"``, XFeat's pretrained descriptor map (giftcli/model/xfeat.py),
-    frozen and shipped apart from the group CNNs.
+    frozen and shipped apart from the group CNNs. ``centre_share`` puts the backbone's
+    own feature at each keypoint's group element beside the embedding
+    (:class:`giftcli.model.networks.BilinearGroupEmbedder`; 0: the embedding alone).
     """
 
     kind: str
@@ -44,10 +46,13 @@ class ModelSettings:
     beta: int = 16
     window: GroupWindow = GroupWindow()
     backbone: str = "cnn"
+    centre_share: float = 0.0
 
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
             raise ValueError(f"unknown backbone {self.backbone!r}; choose from {list(BACKBONES)}")
+        if not 0.0 <= self.centre_share < 1.0:
+            raise ValueError(f"centre_share must be in [0, 1), got {self.centre_share}")
 
     @property
     def pretrained_backbone(self) -> bool:
@@ -63,6 +68,8 @@ class ModelSettings:
         if self.kind == "gift":
             d.update(grid=self.grid.to_dict(), alpha=self.alpha, beta=self.beta)
             d["window"] = self.window.to_dict()
+            if self.centre_share:  # manifests from before the setting stay as they were
+                d["centre_share"] = self.centre_share
         if self.backbone != "cnn":  # manifests from before the setting stay as they were
             d["backbone"] = self.backbone
         return d
@@ -81,6 +88,7 @@ class ModelSettings:
             beta=int(d.get("beta", 16)),
             window=GroupWindow.from_dict(d.get("window")),
             backbone=str(d.get("backbone", "cnn")),
+            centre_share=float(d.get("centre_share", 0.0)),
         )
 
 
@@ -101,6 +109,7 @@ class GIFTModel(nn.Module):
             settings.alpha,
             settings.beta,
             settings.grid.cyclic,
+            settings.centre_share,
         )
         self.dim = self.embedder.out_dim
 

@@ -218,24 +218,41 @@ class BilinearGroupEmbedder(nn.Module):
     """Two group CNNs whose outputs are bilinearly pooled over the group.
 
     The descriptor is the sum over group elements g of the outer products
-    ``alpha_g beta_g^T`` (8 x 16 = 128 values, row-major), L2-normalised.
+    ``alpha_g beta_g^T`` (8 x 16 = 128 values, row-major), L2-normalised. With a
+    ``centre_share`` s > 0 the window's centre feature (the backbone's own feature at the
+    keypoint's group element: the first scale, the middle rotation), L2-normalised, comes
+    first: ``[sqrt(s) * centre, sqrt(1 - s) * pooled]``, so that the cosine of two
+    descriptors is s times their centre features' plus 1 - s times their embeddings'.
 
     Shape:
         - Input: (N, C, S, R) group features, float32 or bfloat16 (the dtype the group
           CNNs and the pooling run in).
-        - Output: (N, alpha * beta) float32 unit-norm descriptors.
+        - Output: (N, alpha * beta) float32 unit-norm descriptors, (N, C + alpha * beta)
+          with a centre share.
     """
 
     def __init__(
-        self, in_ch: int = 32, alpha: int = 8, beta: int = 16, cyclic: bool = False
+        self,
+        in_ch: int = 32,
+        alpha: int = 8,
+        beta: int = 16,
+        cyclic: bool = False,
+        centre_share: float = 0.0,
     ) -> None:
         super().__init__()
+        if not 0.0 <= centre_share < 1.0:
+            raise ValueError(f"centre_share must be in [0, 1), got {centre_share}")
         self.alpha = GroupCNNBranch(in_ch, out_channels=alpha, cyclic=cyclic)
         self.beta = GroupCNNBranch(in_ch, out_channels=beta, cyclic=cyclic)
-        self.out_dim = alpha * beta
+        self.centre_share = centre_share
+        self.out_dim = alpha * beta + (in_ch if centre_share else 0)
 
     def forward(self, group_feats: torch.Tensor) -> torch.Tensor:
         a = self.alpha(group_feats).flatten(2)  # (N, alpha, G)
         b = self.beta(group_feats).flatten(2)  # (N, beta, G)
-        pooled = torch.bmm(a, b.transpose(1, 2)).flatten(1)
-        return l2_normalize(pooled.float(), dim=1)
+        pooled = l2_normalize(torch.bmm(a, b.transpose(1, 2)).flatten(1).float(), dim=1)
+        if not self.centre_share:
+            return pooled
+        centre = l2_normalize(group_feats[:, :, 0, group_feats.shape[3] // 2].float(), dim=1)
+        share = self.centre_share
+        return torch.cat([share**0.5 * centre, (1.0 - share) ** 0.5 * pooled], dim=1)

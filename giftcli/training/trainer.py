@@ -84,11 +84,19 @@ class TrainConfig:
     window_blur: str | None = None
     """Detector windows: the anti-aliasing of the pyramid's levels
     (:data:`giftcli.model.group_sampling.BLURS`); None keeps the architecture's."""
+    centre_share: float | None = None
+    """GIFT models: the share of the descriptor given to the backbone's feature at each
+    keypoint's group element (:class:`giftcli.model.networks.BilinearGroupEmbedder`);
+    None keeps the architecture's."""
     sample: SampleConfig = field(default_factory=SampleConfig)
 
     def model_settings(self) -> ModelSettings:
         """The architecture of ``model`` with this run's window settings."""
         settings = ARCHITECTURES[self.model]
+        if self.centre_share is not None:
+            if settings.kind != "gift":
+                raise ValueError(f"{self.model} has no group embedder: --centre-share is for gift")
+            settings = replace(settings, centre_share=self.centre_share)
         asked = {
             "mode": self.window_mode,
             "reference_size": self.window_reference_size,
