@@ -39,6 +39,7 @@ import cv2
 import numpy as np
 
 from giftcli import __version__
+from giftcli.cli.options import device_option, precision_option, weights_option
 from giftcli.cli.policy import fail, setup_logging
 from giftcli.evaluation.ground_truth import PosedImage, pinhole
 from giftcli.evaluation.plane_scenes import (
@@ -295,15 +296,9 @@ def estimator_means(tables: dict[str, dict[str, dict[str, dict]]]) -> str:
     default=ROOT / "results",
     show_default=True,
 )
-@click.option(
-    "--weights",
-    type=click.Path(exists=True, file_okay=False, path_type=Path),
-    help="weights folder with a manifest.json (default: the shipped weights)",
-)
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
-@click.option(
-    "--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True
-)
+@weights_option
+@device_option
+@precision_option
 @click.option("--descriptors", help="comma-separated: only the rows of these descriptors")
 @click.option("--scenes", help="comma-separated: only these scenes (demo, zoom4x, ...)")
 @click.option("-q", "--quiet", is_flag=True, help="no progress messages")

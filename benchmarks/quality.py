@@ -23,6 +23,7 @@ from pathlib import Path
 import click
 
 from giftcli import __version__
+from giftcli.cli.options import device_option, precision_option, weights_option
 from giftcli.cli.policy import fail, setup_logging
 from giftcli.data.homography_pairs import load_pairs, write_synthetic_set
 from giftcli.data.synthetic_views import SPLITS, SYNTHETIC_SIZE, crop_to_size
@@ -88,15 +89,9 @@ def build_validation_set(
     default=ROOT / "results",
     show_default=True,
 )
-@click.option(
-    "--weights",
-    type=click.Path(exists=True, file_okay=False, path_type=Path),
-    help="weights folder with a manifest.json (default: the shipped weights)",
-)
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
-@click.option(
-    "--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True
-)
+@weights_option
+@device_option
+@precision_option
 @click.option("--descriptors", default=DESCRIPTORS, show_default=True, help="comma-separated names")
 @click.option("--pairs-per-image", type=click.IntRange(min=1), default=2, show_default=True)
 @click.option("--sweep-images", type=click.IntRange(min=0), default=4, show_default=True)

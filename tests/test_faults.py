@@ -86,6 +86,17 @@ def wait_for(condition, proc: subprocess.Popen, timeout: float = 120) -> None:
     raise AssertionError("the run ended or stalled before the condition held")
 
 
+def kill_when(condition, proc: subprocess.Popen) -> None:
+    """SIGKILL ``proc`` once ``condition`` holds (and in any case before returning)."""
+    try:
+        wait_for(condition, proc)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.communicate()
+    assert proc.returncode == -signal.SIGKILL
+
+
 def lock_owner(out: Path) -> int | None:
     try:
         return int(out.with_name(out.name + ".lock").read_text())
@@ -209,13 +220,7 @@ def test_killed_run_leaves_valid_output_and_resumes(weights_env, tmp_path, exist
         )
         done_before = {n: read_features(out, n).descriptors for n in list_h5_names(out)}
     proc = subprocess.Popen(args, env=weights_env, stderr=subprocess.PIPE)
-    try:
-        wait_for(lambda: len(staged(out)) >= 3, proc)
-        proc.send_signal(signal.SIGKILL)
-    finally:
-        proc.kill()
-        proc.wait()
-    assert proc.returncode == -signal.SIGKILL
+    kill_when(lambda: len(staged(out)) >= 3, proc)
     assert len(staged(out)) < 24 - (4 if existing else 0)
     if existing:  # the earlier output is intact
         assert list_h5_names(out) == sorted(done_before)
@@ -290,14 +295,7 @@ def many_features(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]
 def test_killed_match_leaves_valid_output_and_resumes_to_the_same_matches(many_features, tmp_path):
     features, straight = many_features
     out = tmp_path / "matches.h5"
-    proc = start_match(features, out)
-    try:
-        wait_for(lambda: len(staged(out)) >= 20, proc)
-        proc.send_signal(signal.SIGKILL)
-    finally:
-        proc.kill()
-        proc.communicate()
-    assert proc.returncode == -signal.SIGKILL
+    kill_when(lambda: len(staged(out)) >= 20, start_match(features, out))
     before = matched_pairs(out) if out.exists() else {}  # what commits reached it is whole
     assert len(before) + len(staged(out)) < 780
     rerun = gift("match", features, "-o", out)

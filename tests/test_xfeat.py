@@ -71,6 +71,8 @@ def test_damaged_or_missing_xfeat_weights_are_named(tmp_path: Path) -> None:
     (folder / "manifest.json").write_text(json.dumps({XFEAT: entry}))
     with pytest.raises(WeightsError, match=r"xfeat.pt for 'xfeat' is missing; `make xfeat-w"):
         load_xfeat_state(folder)
+    with pytest.raises(WeightsError, match=r"xfeat.pt for 'xfeat' is missing"):
+        make_detector("xfeat", weights=folder)  # the detector reads the folder it is given
     data = bytearray((SHIPPED_WEIGHTS / entry["file"]).read_bytes())
     data[-100] ^= 1
     (folder / entry["file"]).write_bytes(bytes(data))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import torch
@@ -9,6 +11,7 @@ import torch
 from ..io.images import to_gray
 from ..model.weights import load_xfeat_net
 from ..model.xfeat import detect_keypoints, keypoint_heatmap, xfeat_input
+from ..runtime.devices import resolve_device
 from ..types import Keypoints
 
 
@@ -110,15 +113,28 @@ class XFeatDetector:
 
     name = "xfeat"
 
-    def __init__(self, max_keypoints: int = 4096, threshold: float = 0.05) -> None:
+    def __init__(
+        self,
+        max_keypoints: int = 4096,
+        threshold: float = 0.05,
+        weights: Path | None = None,
+        device: torch.device | str = "cpu",
+    ) -> None:
         self.max_keypoints = max_keypoints
         self.threshold = threshold
-        self.net, self.sha256 = load_xfeat_net("cpu")
+        self.device = resolve_device(device) if isinstance(device, str) else device
+        self.net, self.sha256 = load_xfeat_net(self.device, weights)
 
     @classmethod
-    def from_options(cls, max_keypoints: int = 4096, **_: object) -> XFeatDetector:
+    def from_options(
+        cls,
+        max_keypoints: int = 4096,
+        weights: Path | None = None,
+        device: torch.device | str = "cpu",
+        **_: object,
+    ) -> XFeatDetector:
         """Build from :func:`make_detector`'s options (those of other detectors ignored)."""
-        return cls(max_keypoints)
+        return cls(max_keypoints, weights=weights, device=device)
 
     def config(self) -> dict:
         """Every setting that changes the keypoints (stored as features-file provenance)."""
@@ -132,12 +148,12 @@ class XFeatDetector:
     @torch.no_grad()
     def detect(self, image: np.ndarray) -> Keypoints:
         """(H, W, 3) uint8 RGB -> keypoints, strongest first."""
-        resized, rx, ry = xfeat_input(image, torch.device("cpu"))
+        resized, rx, ry = xfeat_input(image, self.device)
         _, logits, reliability = self.net(resized)
         top_k = self.max_keypoints if self.max_keypoints > 0 else logits[0, 0].numel() * 64
         xy, scores = detect_keypoints(keypoint_heatmap(logits), reliability, top_k, self.threshold)
-        kps = Keypoints.from_xy((xy * torch.tensor([rx, ry])).numpy())
-        kps.scores = scores.numpy().astype(np.float32)
+        kps = Keypoints.from_xy(xy.cpu().numpy() * np.float32([rx, ry]))
+        kps.scores = scores.cpu().numpy().astype(np.float32)
         return kps
 
 
@@ -148,7 +164,8 @@ DETECTORS = {"dog": DoGDetector, "xfeat": XFeatDetector, "grid": GridDetector}
 def make_detector(name: str, **options: object) -> DoGDetector | XFeatDetector | GridDetector:
     """Build a detector by registry name from the options that apply to it
     (``max_keypoints``, ``contrast_threshold``, ``one_per_location`` for DoG;
-    ``max_keypoints`` for XFeat; ``grid_step``, ``grid_size`` for the grid).
+    ``max_keypoints``, ``weights`` (a weights folder) and ``device`` for XFeat;
+    ``grid_step``, ``grid_size`` for the grid).
 
     Raises:
         ValueError: an unknown name.

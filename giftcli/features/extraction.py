@@ -264,6 +264,8 @@ def extract(
         max_keypoints=settings.max_keypoints,
         grid_step=settings.grid_step,
         one_per_location=not descriptor.uses_orientation,
+        weights=weights,
+        device=device,
     )
     attrs = provenance(detector, descriptor, settings.resize_max)
     with contextlib.ExitStack() as stack:
