@@ -6,9 +6,10 @@ The 8 images of the demo scene and the 36 of the three posed scenes of
 data``'s wallpapers) make one unordered collection. gift-dw features (DoG, 2048 keypoints, as
 ``benchmarks/demo.py``), every pair matched and verified by COLMAP (``import_colmap``):
 the pairs with 100 or more verified matches are the ones retrieval must find. For K = 20
-(the bar) and smaller K, the share of them among the retrieval pairs, and the images
-``gift reconstruct`` registers from the retrieval pairs' matches against the exhaustive
-ones. Run: ``python benchmarks/retrieval.py`` (a few minutes on 2 cores).
+(the bar) and smaller K, the share of them among the retrieval pairs; for K = 20 also the
+images ``gift reconstruct`` registers from the retrieval pairs' matches against the
+exhaustive ones (the four scenes do not connect, so each reconstruction spends minutes
+trying to join them). Run: ``python benchmarks/retrieval.py`` (a few minutes on 2 cores).
 """
 
 from __future__ import annotations
@@ -37,6 +38,8 @@ DEMO = ROOT / "benchmarks" / "demo_scene" / "images"
 MAX_KEYPOINTS = 2048
 MIN_VERIFIED = 100
 KS = (20, 5, 3)
+RECONSTRUCT_K = 20
+"""The K whose pairs are also reconstructed (the bar's); the smaller K give recall only."""
 
 
 def collection(folder: Path, scenes: Path, data: Path) -> Path:
@@ -99,8 +102,10 @@ def main() -> None:
             retrieved = giftcli.make_pairs(features, tmp / f"k{k}.txt", retrieval=k)
             seconds = time.perf_counter() - start
             found = strong & {frozenset(p) for p in read_pairs(tmp / f"k{k}.txt")}
-            (tmp / f"k{k}").mkdir()
-            model = registered(features, matches, tmp / f"k{k}.txt", images, tmp / f"k{k}")
+            model = "not run"
+            if k == RECONSTRUCT_K:
+                (tmp / f"k{k}").mkdir()
+                model = registered(features, matches, tmp / f"k{k}.txt", images, tmp / f"k{k}")
             rows.append((k, len(retrieved), len(found), seconds, model))
     scenes = sorted({n.split("/")[0] for p in everything for n in p})
     print(
