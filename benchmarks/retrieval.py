@@ -9,7 +9,8 @@ the pairs with 100 or more verified matches are the ones retrieval must find. Fo
 (the bar) and smaller K, the share of them among the retrieval pairs; for K = 20 also the
 images ``gift reconstruct`` registers from the retrieval pairs' matches against the
 exhaustive ones (the four scenes do not connect, so each reconstruction spends minutes
-trying to join them). Run: ``python benchmarks/retrieval.py`` (a few minutes on 2 cores).
+trying to join them). Run: ``python benchmarks/retrieval.py`` (``--no-reconstruct``: the
+shares alone, about 10 minutes on 2 cores; the reconstructions take longer).
 """
 
 from __future__ import annotations
@@ -67,9 +68,14 @@ def verified_matches(database: Path) -> dict[frozenset, int]:
     return out
 
 
-def registered(features: Path, matches: Path, pairs: Path, images: Path, out: Path) -> str:
-    """Images registered by ``gift reconstruct`` from the matches of ``pairs``."""
+def registered(
+    features: Path, matches: Path, pairs: Path, images: Path, out: Path, reconstruct: bool
+) -> str:
+    """Import (and verify) the matches of ``pairs`` into ``out/db.db``; the images ``gift
+    reconstruct`` registers from them, or "not run"."""
     database = giftcli.import_colmap(features, matches, out / "db.db", images, pairs=pairs)
+    if not reconstruct:
+        return "not run"
     try:
         model = giftcli.reconstruct(database.database, images, out / "model", num_threads=2)
     except ReconstructionError as e:
@@ -82,7 +88,11 @@ def main() -> None:
     parser.add_argument(
         "--data", type=Path, default=ROOT / "data" / "wallpapers", help="make data's wallpapers"
     )
+    parser.add_argument(
+        "--no-reconstruct", action="store_true", help="the share of the pairs found only"
+    )
     args = parser.parse_args()
+    reconstruct = not args.no_reconstruct
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         images = collection(tmp / "images", tmp / "scenes", args.data)
@@ -93,7 +103,9 @@ def main() -> None:
         everything = giftcli.make_pairs(features, tmp / "exhaustive.txt")
         matches = giftcli.match(features, tmp / "matches.h5", pairs=tmp / "exhaustive.txt").output
         (tmp / "all").mkdir()
-        base = registered(features, matches, tmp / "exhaustive.txt", images, tmp / "all")
+        base = registered(
+            features, matches, tmp / "exhaustive.txt", images, tmp / "all", reconstruct
+        )
         counts = verified_matches(tmp / "all" / "db.db")
         strong = {p for p, n in counts.items() if n >= MIN_VERIFIED}
         rows = []
@@ -103,9 +115,10 @@ def main() -> None:
             seconds = time.perf_counter() - start
             found = strong & {frozenset(p) for p in read_pairs(tmp / f"k{k}.txt")}
             model = "not run"
-            if k == RECONSTRUCT_K:
+            if k == RECONSTRUCT_K and reconstruct:
                 (tmp / f"k{k}").mkdir()
-                model = registered(features, matches, tmp / f"k{k}.txt", images, tmp / f"k{k}")
+                pairs = tmp / f"k{k}.txt"
+                model = registered(features, matches, pairs, images, tmp / f"k{k}", reconstruct)
             rows.append((k, len(retrieved), len(found), seconds, model))
     scenes = sorted({n.split("/")[0] for p in everything for n in p})
     print(
