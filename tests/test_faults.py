@@ -763,14 +763,21 @@ def test_a_ctrl_c_swallowed_by_a_finaliser_surfaces_at_the_next_step():
                 pass
 
     seen = []
-    with (
-        sticky_interrupts(),
-        pytest.raises(KeyboardInterrupt),
-        progress_bar(range(5), "steps", enabled=False) as steps,
-    ):
-        for step in steps:
-            seen.append(step)
-            if step == 1:
-                SignalsOnCollection()  # collected at once
-    assert seen == [0, 1]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # ignored in a nohup job
+    try:
+        with (
+            sticky_interrupts(),
+            pytest.raises(KeyboardInterrupt),
+            progress_bar(range(5), "steps", enabled=False) as steps,
+        ):
+            for step in steps:
+                seen.append(step)
+                if step == 1:
+                    SignalsOnCollection()  # collected at once
+        assert seen == [0, 1]
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        with sticky_interrupts():  # an ignored Ctrl-C stays ignored
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before)

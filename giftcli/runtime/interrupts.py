@@ -25,9 +25,15 @@ def _on_sigint(signum: int, frame: object) -> None:
 
 @contextlib.contextmanager
 def sticky_interrupts() -> Iterator[None]:
-    """Remember every Ctrl-C inside the block (a no-op outside the main thread)."""
+    """Remember every Ctrl-C inside the block.
+
+    A no-op outside the main thread, and where SIGINT does not raise
+    :class:`KeyboardInterrupt` to begin with (ignored, as in a background job of a
+    non-interactive shell, or handled by the caller).
+    """
     global _pending
-    if threading.current_thread() is not threading.main_thread():
+    main = threading.current_thread() is threading.main_thread()
+    if not main or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
         yield
         return
     previous = signal.signal(signal.SIGINT, _on_sigint)
