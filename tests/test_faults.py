@@ -86,6 +86,29 @@ def wait_for(condition, proc: subprocess.Popen, timeout: float = 120) -> None:
     raise AssertionError("the run ended or stalled before the condition held")
 
 
+def terminal_run(args: list[str], **kwargs) -> subprocess.Popen:
+    """``args`` as their own process with SIGINT as a terminal's command has it: a test
+    run started in the background of a script inherits it ignored, and so would the run."""
+    return subprocess.Popen(
+        args,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        **kwargs,
+    )
+
+
+def interrupt_when(condition, proc: subprocess.Popen) -> str:
+    """Ctrl-C ``proc`` once ``condition`` holds; checks that it exits with 130 saying it
+    was interrupted, and returns its stderr."""
+    wait_for(condition, proc)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    assert err.splitlines()[-1] == INTERRUPTED
+    return err
+
+
 def kill_when(condition, proc: subprocess.Popen) -> None:
     """SIGKILL ``proc`` once ``condition`` holds (and in any case before returning)."""
     try:
@@ -241,20 +264,7 @@ def test_ctrl_c_keeps_what_is_done_says_so_and_exits_130(weights_env, tmp_path):
     root = images(tmp_path / "images", 24)
     out = tmp_path / "feats.h5"
     args = [str(a) for a in (*GIFT, "extract", root, "-o", out, *LEARNED)]
-    # A test run started in the background of a script inherits SIGINT ignored, and
-    # so would the run: give it the default disposition, as a terminal's command has.
-    proc = subprocess.Popen(
-        args,
-        env=weights_env,
-        stderr=subprocess.PIPE,
-        text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-    )
-    wait_for(lambda: len(staged(out)) >= 3, proc)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=300)
-    assert proc.returncode == 130, err
-    assert err.splitlines()[-1] == INTERRUPTED
+    err = interrupt_when(lambda: len(staged(out)) >= 3, terminal_run(args, env=weights_env))
     saved = re.search(rf"{out}: (\d+) more image\(s\) saved \((\d+) in all\)", err)
     assert saved and saved.group(1) == saved.group(2), err
     count = int(saved.group(1))
@@ -272,14 +282,8 @@ def matched_pairs(path: Path) -> dict[tuple[str, str], np.ndarray]:
 
 
 def start_match(features: Path, out: Path) -> subprocess.Popen:
-    """``gift match`` as its own process, with SIGINT as a terminal's command has it
-    (a run started in the background of a script inherits it ignored)."""
-    return subprocess.Popen(
-        [*GIFT, "match", str(features), "-o", str(out), "-q"],
-        stderr=subprocess.PIPE,
-        text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-    )
+    """``gift match`` as its own process (:func:`terminal_run`)."""
+    return terminal_run([*GIFT, "match", str(features), "-o", str(out), "-q"])
 
 
 @pytest.fixture(scope="module")
@@ -314,12 +318,7 @@ def test_killed_match_leaves_valid_output_and_resumes_to_the_same_matches(many_f
 def test_ctrl_c_of_match_keeps_what_is_done_says_so_and_exits_130(many_features, tmp_path):
     features, _ = many_features
     out = tmp_path / "matches.h5"
-    proc = start_match(features, out)
-    wait_for(lambda: len(staged(out)) >= 20, proc)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=300)
-    assert proc.returncode == 130, err
-    assert err.splitlines()[-1] == INTERRUPTED
+    err = interrupt_when(lambda: len(staged(out)) >= 20, start_match(features, out))
     saved = re.search(rf"{out}: (\d+) more pair\(s\) saved \((\d+) in all\)", err)
     assert saved, err
     count = int(saved.group(2))

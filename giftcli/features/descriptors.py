@@ -172,7 +172,7 @@ def load_descriptor(
     peers = ("sift", XFEAT)
     if name not in DESCRIPTORS or (name not in peers and name not in {*ARCHITECTURES, *READINGS}):
         raise ValueError(f"unknown descriptor {name!r}; choose from {list(DESCRIPTORS)}")
-    device = resolve_device(device) if isinstance(device, str) else device
+    device = resolve_device(device)
     precision = resolve_precision(precision, device)
     if name == "sift":
         return SIFTDescriptor()
@@ -195,7 +195,7 @@ def load_descriptors(
         ValueError: an unknown name.
         DeviceError: a device that is not there.
     """
-    device = resolve_device(device) if isinstance(device, str) else device
+    device = resolve_device(device)
     descriptors, unavailable = [], {}
     for name in dict.fromkeys(names):
         try:

@@ -122,7 +122,7 @@ class XFeatDetector:
     ) -> None:
         self.max_keypoints = max_keypoints
         self.threshold = threshold
-        self.device = resolve_device(device) if isinstance(device, str) else device
+        self.device = resolve_device(device)
         self.net, self.sha256 = load_xfeat_net(self.device, weights)
 
     @classmethod

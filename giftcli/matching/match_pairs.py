@@ -163,7 +163,7 @@ def match(
         raise ValueError("give an output: a matches file and/or a COLMAP database")
     if output is not None and features is not None and output.resolve() == features.resolve():
         raise MatchInputError(f"{output}: the matches would overwrite the features; choose another")
-    device = resolve_device(device) if isinstance(device, str) else device
+    device = resolve_device(device)
     with contextlib.ExitStack() as stack:
         if colmap_db is not None:
             # First in, last out: after every pycolmap connection below has closed.

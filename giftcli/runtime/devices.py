@@ -13,8 +13,11 @@ class DeviceError(GiftError, ValueError):
     """A device that was asked for but is not there."""
 
 
-def resolve_device(choice: str = "auto") -> torch.device:
-    """``auto`` -> cuda when available, else cpu; ``cuda`` without a GPU is an error."""
+def resolve_device(choice: str | torch.device = "auto") -> torch.device:
+    """``auto`` -> cuda when available, else cpu; ``cuda`` without a GPU is an error.
+    A ``torch.device`` is taken as it is (already resolved)."""
+    if isinstance(choice, torch.device):
+        return choice
     if choice not in DEVICE_CHOICES:
         raise ValueError(f"unknown device {choice!r}; choose from {list(DEVICE_CHOICES)}")
     if choice == "auto":
