@@ -6,11 +6,12 @@ The 8 images of the demo scene and the 36 of the three posed scenes of
 data``'s wallpapers) make one unordered collection. gift-dw features (DoG, 2048 keypoints, as
 ``benchmarks/demo.py``), every pair matched and verified by COLMAP (``import_colmap``):
 the pairs with 100 or more verified matches are the ones retrieval must find. For K = 20
-(the bar) and smaller K, the share of them among the retrieval pairs; for K = 20 also the
-images ``gift reconstruct`` registers from the retrieval pairs' matches against the
-exhaustive ones (the four scenes do not connect, so each reconstruction spends minutes
-trying to join them). Run: ``python benchmarks/retrieval.py`` (``--no-reconstruct``: the
-shares alone, about 10 minutes on 2 cores; the reconstructions take longer).
+(the bar) and smaller K, the share of them among the retrieval pairs, and the pairs across
+scenes that verification let through. Then ``gift reconstruct`` per scene: the images it
+registers from the scene's exhaustive pairs against those from the scene's share of the
+collection's retrieval pairs (the four scenes do not connect, and a mapper given all of
+them spends most of its time trying to join them). Run: ``python benchmarks/retrieval.py``
+(about 10 minutes on 2 cores; ``--no-reconstruct``: the shares alone).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from posed_scenes import build_scenes
 from speed import cpu_description
 
 import giftcli
-from giftcli.matching.pairs import read_pairs
+from giftcli.matching.pairs import write_pairs
 from giftcli.sfm.reconstruction import ReconstructionError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,8 +40,6 @@ DEMO = ROOT / "benchmarks" / "demo_scene" / "images"
 MAX_KEYPOINTS = 2048
 MIN_VERIFIED = 100
 KS = (20, 5, 3)
-RECONSTRUCT_K = 20
-"""The K whose pairs are also reconstructed (the bar's); the smaller K give recall only."""
 
 
 def collection(folder: Path, scenes: Path, data: Path) -> Path:
@@ -68,19 +67,24 @@ def verified_matches(database: Path) -> dict[frozenset, int]:
     return out
 
 
-def registered(
-    features: Path, matches: Path, pairs: Path, images: Path, out: Path, reconstruct: bool
-) -> str:
-    """Import (and verify) the matches of ``pairs`` into ``out/db.db``; the images ``gift
-    reconstruct`` registers from them, or "not run"."""
-    database = giftcli.import_colmap(features, matches, out / "db.db", images, pairs=pairs)
-    if not reconstruct:
-        return "not run"
+def reconstruct_scene(features: Path, matches: Path, pairs: list, images: Path, out: Path) -> str:
+    """Import (and verify) ``pairs`` into ``out/db.db`` and reconstruct: the images of the
+    pairs that ``gift reconstruct`` registers."""
+    out.mkdir()
+    write_pairs(out / "pairs.txt", pairs)
+    database = giftcli.import_colmap(
+        features, matches, out / "db.db", images, pairs=out / "pairs.txt"
+    )
+    names = {n for p in pairs for n in p}
     try:
         model = giftcli.reconstruct(database.database, images, out / "model", num_threads=2)
     except ReconstructionError as e:
-        return f"none ({e})"
-    return f"{model.num_registered}/{model.num_images} in {model.num_models} model(s)"
+        return f"none of {len(names)} ({e})"
+    return f"{model.num_registered}/{len(names)} ({model.num_models} model(s))"
+
+
+def scene_of(name: str) -> str:
+    return name.split("/")[0]
 
 
 def main() -> None:
@@ -92,7 +96,6 @@ def main() -> None:
         "--no-reconstruct", action="store_true", help="the share of the pairs found only"
     )
     args = parser.parse_args()
-    reconstruct = not args.no_reconstruct
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         images = collection(tmp / "images", tmp / "scenes", args.data)
@@ -102,37 +105,49 @@ def main() -> None:
         extract_s = time.perf_counter() - start
         everything = giftcli.make_pairs(features, tmp / "exhaustive.txt")
         matches = giftcli.match(features, tmp / "matches.h5", pairs=tmp / "exhaustive.txt").output
-        (tmp / "all").mkdir()
-        base = registered(
-            features, matches, tmp / "exhaustive.txt", images, tmp / "all", reconstruct
-        )
-        counts = verified_matches(tmp / "all" / "db.db")
+        giftcli.import_colmap(features, matches, tmp / "all.db", images)
+        counts = verified_matches(tmp / "all.db")
         strong = {p for p, n in counts.items() if n >= MIN_VERIFIED}
-        rows = []
+        rows, retrieved = [], {}
         for k in KS:
             start = time.perf_counter()
-            retrieved = giftcli.make_pairs(features, tmp / f"k{k}.txt", retrieval=k)
+            retrieved[k] = giftcli.make_pairs(features, tmp / f"k{k}.txt", retrieval=k)
             seconds = time.perf_counter() - start
-            found = strong & {frozenset(p) for p in read_pairs(tmp / f"k{k}.txt")}
-            model = "not run"
-            if k == RECONSTRUCT_K and reconstruct:
-                (tmp / f"k{k}").mkdir()
-                pairs = tmp / f"k{k}.txt"
-                model = registered(features, matches, pairs, images, tmp / f"k{k}", reconstruct)
-            rows.append((k, len(retrieved), len(found), seconds, model))
-    scenes = sorted({n.split("/")[0] for p in everything for n in p})
+            picked = {frozenset(p) for p in retrieved[k]}
+            across = sum(
+                1 for p in picked if len({scene_of(n) for n in p}) > 1 and counts.get(p, 0) > 0
+            )
+            rows.append((k, len(picked), len(strong & picked), across, seconds))
+        scenes = sorted({scene_of(n) for p in everything for n in p})
+        models = []
+        for scene in scenes if not args.no_reconstruct else []:
+            cells = []
+            for label, pairs in (
+                ("exhaustive", everything),
+                *((f"K = {k}", retrieved[k]) for k in KS),
+            ):
+                own = [p for p in pairs if scene_of(p[0]) == scene_of(p[1]) == scene]
+                out = tmp / scene / label.replace(" = ", "")
+                cells.append(
+                    (label, len(own), reconstruct_scene(features, matches, own, images, out))
+                )
+            models.append((scene, cells))
     print(
         f"retrieval pairs: {len(scenes)} scenes ({', '.join(scenes)}), "
         f"{len({n for p in everything for n in p})} images, gift-dw DoG {MAX_KEYPOINTS}"
     )
     print(f"  CPU: {cpu_description()}, {os.cpu_count()} cores; extraction {extract_s:.0f} s")
     print(f"  exhaustive: {len(everything)} pairs, {len(strong)} with {MIN_VERIFIED}+ verified")
-    print(f"    matches; reconstruct registers {base}")
-    for k, count, found, seconds, model in rows:
+    for k, count, found, across, seconds in rows:
         share = found / len(strong) if strong else 1.0
         print(
             f"  K = {k:2d}: {count:3d} pairs ({seconds:.1f} s), {found}/{len(strong)} "
-            f"= {share:.0%} of the {MIN_VERIFIED}+ pairs; reconstruct registers {model}"
+            f"= {share:.0%} of the {MIN_VERIFIED}+ pairs; {across} verified pairs across scenes"
+        )
+    for scene, cells in models:
+        print(
+            f"  reconstruct {scene}: "
+            + "; ".join(f"{label} ({n} pairs) {r}" for label, n, r in cells)
         )
 
 

@@ -196,6 +196,17 @@ def test_poselib_recovers_a_known_pose_through_outliers(
     assert (failed.success, failed.err_R_deg, failed.err_t_deg) == (False, FAILED_DEG, FAILED_DEG)
 
 
+def test_opencv_on_matches_without_motion_is_a_failed_pose_not_a_crash():
+    """The same points in both images (no motion: OpenCV's five-point solver asserts on
+    such samples) give a failed estimate, which pose-eval scores as 180 degrees."""
+    k0, _, camera0, camera1, _ = synthetic_correspondences(0.0)
+    c0 = camera0.to_pycolmap()
+    estimate = estimate_relative_pose(k0, k0.copy(), c0, c0, 1.0, "opencv")
+    assert not estimate.success
+    failed = evaluate_pair("s", camera0, camera0, k0, k0.copy(), PoseEvalConfig(estimator="opencv"))
+    assert (failed.success, failed.err_R_deg) == (False, FAILED_DEG)
+
+
 def test_poselib_agrees_with_pycolmap_on_the_demo_scene(tmp_path):
     """The bundled demo scene, SIFT at 1024 DoG keypoints, all 28 pairs: the two LO-RANSAC
     estimators agree pair by pair within the pose noise, and both are close to the truth."""

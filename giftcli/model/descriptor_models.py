@@ -12,6 +12,7 @@ from ..runtime.thread_jobs import job_slots, map_jobs
 from .group_features import compute_group_features, sample_feature_map
 from .group_sampling import GroupGrid
 from .group_windows import GroupWindow, select_windows, usable_depth, window_starts
+from .keypoint_patches import PatchReading, patch_features
 from .networks import BilinearGroupEmbedder, VanillaCNN, l2_normalize, normalize_image
 from .xfeat import XFeatBackbone
 
@@ -36,6 +37,9 @@ class ModelSettings:
     frozen and shipped apart from the group CNNs. ``centre_share`` puts the backbone's
     own feature at each keypoint's group element beside the embedding
     (:class:`giftcli.model.networks.BilinearGroupEmbedder`; 0: the embedding alone).
+    ``patch`` puts the backbone's feature on a patch cut to each keypoint's frame in
+    front of all that, with the cosine share it names
+    (giftcli/model/keypoint_patches.py; a reading: it has no weights and is not trained).
     """
 
     kind: str
@@ -47,12 +51,15 @@ class ModelSettings:
     window: GroupWindow = GroupWindow()
     backbone: str = "cnn"
     centre_share: float = 0.0
+    patch: PatchReading | None = None
 
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
             raise ValueError(f"unknown backbone {self.backbone!r}; choose from {list(BACKBONES)}")
         if not 0.0 <= self.centre_share < 1.0:
             raise ValueError(f"centre_share must be in [0, 1), got {self.centre_share}")
+        if self.patch is not None and self.kind != "gift":
+            raise ValueError(f"a patch reading needs a 'gift' model, not {self.kind!r}")
 
     @property
     def pretrained_backbone(self) -> bool:
@@ -70,6 +77,8 @@ class ModelSettings:
             d["window"] = self.window.to_dict()
             if self.centre_share:  # manifests from before the setting stay as they were
                 d["centre_share"] = self.centre_share
+            if self.patch is not None:
+                d["patch"] = self.patch.to_dict()
         if self.backbone != "cnn":  # manifests from before the setting stay as they were
             d["backbone"] = self.backbone
         return d
@@ -89,11 +98,13 @@ class ModelSettings:
             window=GroupWindow.from_dict(d.get("window")),
             backbone=str(d.get("backbone", "cnn")),
             centre_share=float(d.get("centre_share", 0.0)),
+            patch=PatchReading.from_dict(d.get("patch")),
         )
 
 
 class GIFTModel(nn.Module):
-    """Vanilla CNN over the group warps, then the bilinear group embedder."""
+    """Vanilla CNN over the group warps, then the bilinear group embedder (after the
+    backbone's features on keypoint patches, with a :class:`PatchReading`)."""
 
     def __init__(self, settings: ModelSettings) -> None:
         super().__init__()
@@ -111,7 +122,8 @@ class GIFTModel(nn.Module):
             settings.grid.cyclic,
             settings.centre_share,
         )
-        self.dim = self.embedder.out_dim
+        patch_dim = self.extractor.out_channels if settings.patch else 0
+        self.dim = patch_dim + self.embedder.out_dim
 
     def window_features(
         self,
@@ -160,13 +172,25 @@ class GIFTModel(nn.Module):
         """(H, W, 3) uint8 RGB + (N, 2) keypoints -> (N, D) float32 unit descriptors.
 
         ``sizes``/``angles`` (OpenCV's keypoint diameter and angle) place the
-        ``detector`` group windows; ``dtype`` is the compute precision.
+        ``detector`` group windows and the keypoint patches (a keypoint without a
+        measured size gets the window's reference size); ``dtype`` is the compute
+        precision.
         """
         gfeats = self.window_features(image, keypoints, sizes, angles, batched, dtype)
         device = gfeats.device
         chunk = min(KEYPOINT_CHUNK, max(1, -(-len(gfeats) // job_slots(device))))
         chunks = map_jobs(lambda c: self.embedder(c.to(dtype)), gfeats.split(chunk), device)
-        out = torch.cat(chunks) if chunks else gfeats.new_zeros(0, self.dim)
+        out = torch.cat(chunks) if chunks else gfeats.new_zeros(0, self.embedder.out_dim)
+        reading = self.settings.patch
+        if reading is not None:
+            window = self.settings.window
+            diameters = np.full(len(keypoints), window.reference_size, np.float32)
+            if sizes is not None:
+                diameters = np.where(sizes > 0, sizes, diameters)
+            turned = angles if window.follows_orientation(self.grid) else None
+            patches = patch_features(self.extractor, image, keypoints, diameters, turned, reading)
+            share = reading.share
+            out = torch.cat([share**0.5 * patches, (1.0 - share) ** 0.5 * out], dim=1)
         return out.cpu().numpy().astype(np.float32)
 
 

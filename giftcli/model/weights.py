@@ -33,6 +33,7 @@ from ..runtime.settings_diff import changed_settings
 from .descriptor_models import GIFTModel, ModelSettings, VCNNModel, build_model
 from .group_sampling import GIFT_GRID, GIFT_R_GRID
 from .group_windows import GroupWindow
+from .keypoint_patches import PatchReading
 from .xfeat import XFeatNet
 
 ARCHITECTURES: dict[str, ModelSettings] = {
@@ -53,11 +54,14 @@ ARCHITECTURES: dict[str, ModelSettings] = {
         replace(GIFT_GRID, scale_step=0.7071),
         window=GroupWindow("detector", depth=11, reference_size=3.0, interpolate=True),
         backbone="xfeat",
+        centre_share=0.9,
+        patch=PatchReading(size=64, extent=8.0, share=0.6),
     ),
 }
 """The architecture of each learned descriptor name (``gift-dw``: half-octave levels,
 a window spans 2 octaves of an 11-level pyramid, 1 .. 1/32; ``gift-xf``: the same
-group on XFeat's pretrained descriptor map)."""
+group on XFeat's pretrained descriptor map, read with its keypoint's group element
+(centre) and on keypoint patches, the shares chosen on the validation splits)."""
 
 READINGS: dict[str, tuple[str, str]] = {
     "gift-s": ("gift-dw", "scale"),

@@ -8,10 +8,13 @@ are defined. Thresholds are in pixels for every estimator.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+logger = logging.getLogger("giftcli")
 
 MIN_MATCHES = 5
 """Fewer matches than this (the 5-point minimum) is a failed estimate, not an attempt."""
@@ -73,7 +76,8 @@ def estimate_relative_pose(
 
     Returns:
         A :class:`PoseEstimate`; ``success`` is False with fewer than
-        :data:`MIN_MATCHES` matches or when the estimator finds nothing.
+        :data:`MIN_MATCHES` matches or when the estimator finds nothing (or, OpenCV's,
+        gives up on a degenerate sample).
     """
     import pycolmap
 
@@ -109,9 +113,13 @@ def _opencv_pose(p0, p1, camera0, camera1, threshold_px, random_seed) -> PoseEst
     n1 = np.asarray(camera1.cam_from_img(p1), np.float64)
     focal = (camera0.mean_focal_length() + camera1.mean_focal_length()) / 2
     cv2.setRNGSeed(random_seed)
-    E, mask = cv2.findEssentialMat(
-        n0, n1, np.eye(3), method=cv2.RANSAC, prob=0.99999, threshold=threshold_px / focal
-    )
+    try:
+        E, mask = cv2.findEssentialMat(
+            n0, n1, np.eye(3), method=cv2.RANSAC, prob=0.99999, threshold=threshold_px / focal
+        )
+    except cv2.error as e:  # its five-point solver asserts on some degenerate samples
+        logger.debug("findEssentialMat failed on %d matches: %s", len(p0), e)
+        return PoseEstimate.failure(len(p0))
     if E is None or mask is None:
         return PoseEstimate.failure(len(p0))
     best = PoseEstimate.failure(len(p0))

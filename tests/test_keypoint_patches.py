@@ -1,0 +1,114 @@
+"""Keypoint patches: their geometry under turns and zoom, their settings, and gift-xf's reading."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from conftest import make_texture
+
+from giftcli.model.descriptor_models import ModelSettings, build_model
+from giftcli.model.keypoint_patches import PatchReading, keypoint_patches, patch_features
+from giftcli.model.weights import ARCHITECTURES, load_model, load_xfeat_state, register_weights
+from giftcli.model.xfeat import XFeatBackbone
+
+READING = PatchReading(size=32, extent=8.0, share=0.5)
+XY = np.array([[80.0, 60.0], [140.0, 100.0], [110.0, 80.0], [60.0, 110.0], [170.0, 50.0]])
+SIZES = np.array([4.0, 6.0, 12.0, 20.0, 30.0])  # pyramid levels 0, 0, 1, 2, 2
+ANGLES = np.array([10.0, 100.0, 200.0, 300.0, 50.0])
+
+
+def turned(image: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The image turned clockwise on screen by 90 degrees, and where points go."""
+    xy_turned = np.stack([image.shape[0] - 1 - xy[:, 1], xy[:, 0]], 1)
+    return np.ascontiguousarray(np.rot90(image, -1)), xy_turned
+
+
+def test_a_patch_follows_its_keypoint_through_a_90_degree_turn() -> None:
+    """The patch of a keypoint turned with its image (OpenCV angle 90 degrees more) is
+    the same patch, at every pyramid level (odd image sides: halving commutes with the
+    turn); read upright, the patches differ."""
+    image = make_texture(161, 225, seed=3)
+    image_t, xy_t = turned(image, XY)
+    p0 = keypoint_patches(image, XY, SIZES, ANGLES, READING)
+    p1 = keypoint_patches(image_t, xy_t, SIZES, (ANGLES + 90.0) % 360, READING)
+    assert p0.shape == (len(XY), 32, 32) and p0.dtype == np.float32
+    assert p0.min() >= 0.0 and p0.max() <= 1.0
+    error = np.abs(p0 - p1).max(axis=(1, 2))
+    assert error.max() < 0.02, error
+    upright = keypoint_patches(image_t, xy_t, SIZES, None, READING)
+    assert (np.abs(p0 - upright).max(axis=(1, 2)) > 10 * error.max()).all()
+
+
+def test_a_patch_covers_the_same_ground_under_zoom() -> None:
+    """Halving the image and the keypoint's diameter gives nearly the same patch (one
+    pyramid level coarser), and a patch of the wrong extent does not."""
+    image = make_texture(240, 320, seed=5)
+    small = cv2.resize(image, (160, 120), interpolation=cv2.INTER_AREA)
+    xy = np.array([[160.0, 120.0], [100.0, 90.0], [220.0, 150.0]])
+    sizes = np.array([12.0, 16.0, 24.0])
+    p0 = keypoint_patches(image, xy, sizes, ANGLES[:3], READING)
+    p1 = keypoint_patches(small, xy / 2 - 0.25, sizes / 2, ANGLES[:3], READING)
+    wrong = keypoint_patches(small, xy / 2 - 0.25, sizes, ANGLES[:3], READING)
+    corr = [np.corrcoef(a.ravel(), b.ravel())[0, 1] for a, b in zip(p0, p1, strict=True)]
+    corr_wrong = [np.corrcoef(a.ravel(), b.ravel())[0, 1] for a, b in zip(p0, wrong, strict=True)]
+    assert min(corr) > 0.9, corr  # measured 0.97-0.99
+    assert max(corr_wrong) < min(corr) - 0.2, corr_wrong
+
+
+def test_patch_reading_settings_are_checked_and_round_trip() -> None:
+    for bad in ({"size": 48}, {"size": 0}, {"extent": 0.0}, {"share": 0.0}, {"share": 1.0}):
+        with pytest.raises(ValueError):
+            replace(READING, **bad)
+    settings = ARCHITECTURES["gift-xf"]
+    assert settings.patch is not None
+    assert ModelSettings.from_dict(settings.to_dict()) == settings
+    assert "patch" not in ARCHITECTURES["gift-dw"].to_dict()  # older manifests stay as they were
+    with pytest.raises(ValueError, match="needs a 'gift' model"):
+        replace(ARCHITECTURES["vcnn"], patch=READING)
+
+
+@pytest.fixture(scope="module")
+def gift_xf(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """gift-xf with seeded group CNNs over XFeat's published backbone."""
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("w") / "gift-xf.pt"
+    register_weights("gift-xf", build_model(ARCHITECTURES["gift-xf"]), path)
+    return path.parent
+
+
+def test_gift_xf_puts_its_patch_features_first_with_their_share(gift_xf: Path) -> None:
+    model, _ = load_model("gift-xf", directory=gift_xf)
+    reading = model.settings.patch
+    image = make_texture(161, 225, seed=3)
+    desc = model.describe(image, XY, SIZES, ANGLES)
+    assert desc.shape == (len(XY), model.dim) and model.dim == 64 + model.embedder.out_dim
+    np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
+    patches = patch_features(model.extractor, image, XY, SIZES, ANGLES, reading).numpy()
+    np.testing.assert_allclose(desc[:, :64], reading.share**0.5 * patches, atol=1e-6)
+    backbone = XFeatBackbone()
+    backbone.net.load_state_dict(load_xfeat_state()[0])
+    again = patch_features(backbone.eval(), image, XY, SIZES, ANGLES, reading).numpy()
+    np.testing.assert_allclose(again, patches, atol=1e-6)  # the model's backbone is XFeat's
+
+
+def test_gift_xf_descriptors_follow_a_90_degree_turn(gift_xf: Path) -> None:
+    """Whole descriptors (patch, window centre and embedding) of keypoints turned with
+    their image are the originals', far from the others'; gift-xf-s's patches stay upright."""
+    model, _ = load_model("gift-xf", directory=gift_xf)
+    image = make_texture(161, 225, seed=3)
+    image_t, xy_t = turned(image, XY)
+    d0 = model.describe(image, XY, SIZES, ANGLES)
+    d1 = model.describe(image_t, xy_t, SIZES, (ANGLES + 90.0) % 360)
+    cos = d0 @ d1.T
+    others = np.where(np.eye(len(XY), dtype=bool), -np.inf, cos).max(1)
+    assert np.diag(cos).min() > 0.99, np.diag(cos)
+    assert others.max() < np.diag(cos).min() - 0.05, others  # measured 0.85-0.93
+    upright, _ = load_model("gift-xf-s", directory=gift_xf)
+    u0 = upright.describe(image, XY, SIZES, ANGLES)[:, :64]
+    u1 = upright.describe(image, XY, SIZES, ANGLES + 90.0)[:, :64]
+    np.testing.assert_allclose(u0, u1, atol=1e-6)  # angles are not used
