@@ -70,7 +70,7 @@ def verified_matches(database: Path) -> dict[frozenset, int]:
 def reconstruct_scene(features: Path, matches: Path, pairs: list, images: Path, out: Path) -> str:
     """Import (and verify) ``pairs`` into ``out/db.db`` and reconstruct: the images of the
     pairs that ``gift reconstruct`` registers."""
-    out.mkdir()
+    out.mkdir(parents=True)
     write_pairs(out / "pairs.txt", pairs)
     database = giftcli.import_colmap(
         features, matches, out / "db.db", images, pairs=out / "pairs.txt"

@@ -30,7 +30,8 @@ MIN_PRECISION = {"gift-dw": 0.92, "gift-r": 0.92, "gift-xf": 0.92, "gift": 0.43,
 """Each model must reach this precision and ten times the measured chance level: a few
 points under what the shipped weights measure (fp32, Intel Xeon Ice Lake: gift-dw 0.966,
 gift-r 0.965, gift-xf 0.967 (AMD EPYC Zen 3), gift 0.471, vcnn 0.062; bf16 within a point
-of these), so that a ``gift-dw``, ``gift-r`` or ``gift-xf`` that lost its rotation invariance fails."""
+of these), so that a ``gift-dw``, ``gift-r`` or ``gift-xf`` that lost its rotation
+invariance fails."""
 
 
 def _precision(
