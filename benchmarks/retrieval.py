@@ -108,15 +108,16 @@ def main() -> None:
         giftcli.import_colmap(features, matches, tmp / "all.db", images)
         counts = verified_matches(tmp / "all.db")
         strong = {p for p, n in counts.items() if n >= MIN_VERIFIED}
+        false_links = [n for p, n in counts.items() if len({scene_of(i) for i in p}) > 1 and n]
         rows, retrieved = [], {}
         for k in KS:
             start = time.perf_counter()
             retrieved[k] = giftcli.make_pairs(features, tmp / f"k{k}.txt", retrieval=k)
             seconds = time.perf_counter() - start
             picked = {frozenset(p) for p in retrieved[k]}
-            across = sum(
-                1 for p in picked if len({scene_of(n) for n in p}) > 1 and counts.get(p, 0) > 0
-            )
+            across = [
+                counts[p] for p in picked if len({scene_of(n) for n in p}) > 1 and counts.get(p)
+            ]
             rows.append((k, len(picked), len(strong & picked), across, seconds))
         scenes = sorted({scene_of(n) for p in everything for n in p})
         models = []
@@ -137,12 +138,17 @@ def main() -> None:
         f"{len({n for p in everything for n in p})} images, gift-dw DoG {MAX_KEYPOINTS}"
     )
     print(f"  CPU: {cpu_description()}, {os.cpu_count()} cores; extraction {extract_s:.0f} s")
-    print(f"  exhaustive: {len(everything)} pairs, {len(strong)} with {MIN_VERIFIED}+ verified")
+    print(
+        f"  exhaustive: {len(everything)} pairs, {len(strong)} with {MIN_VERIFIED}+ verified "
+        f"matches; {len(false_links)} pairs across scenes verified (at most "
+        f"{max(false_links, default=0)} matches)"
+    )
     for k, count, found, across, seconds in rows:
         share = found / len(strong) if strong else 1.0
         print(
             f"  K = {k:2d}: {count:3d} pairs ({seconds:.1f} s), {found}/{len(strong)} "
-            f"= {share:.0%} of the {MIN_VERIFIED}+ pairs; {across} verified pairs across scenes"
+            f"= {share:.0%} of the {MIN_VERIFIED}+ pairs; {len(across)} verified pairs across "
+            f"scenes (at most {max(across, default=0)} matches)"
         )
     for scene, cells in models:
         print(
