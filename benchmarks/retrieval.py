@@ -87,6 +87,11 @@ def scene_of(name: str) -> str:
     return name.split("/")[0]
 
 
+def across_scenes(pairs, counts: dict[frozenset, int]) -> list[int]:
+    """The verified match counts of those ``pairs`` (frozensets) that join two scenes."""
+    return [counts[p] for p in pairs if len({scene_of(n) for n in p}) > 1 and counts.get(p)]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -108,17 +113,16 @@ def main() -> None:
         giftcli.import_colmap(features, matches, tmp / "all.db", images)
         counts = verified_matches(tmp / "all.db")
         strong = {p for p, n in counts.items() if n >= MIN_VERIFIED}
-        false_links = [n for p, n in counts.items() if len({scene_of(i) for i in p}) > 1 and n]
+        false_links = across_scenes(counts, counts)
         rows, retrieved = [], {}
         for k in KS:
             start = time.perf_counter()
             retrieved[k] = giftcli.make_pairs(features, tmp / f"k{k}.txt", retrieval=k)
             seconds = time.perf_counter() - start
             picked = {frozenset(p) for p in retrieved[k]}
-            across = [
-                counts[p] for p in picked if len({scene_of(n) for n in p}) > 1 and counts.get(p)
-            ]
-            rows.append((k, len(picked), len(strong & picked), across, seconds))
+            rows.append(
+                (k, len(picked), len(strong & picked), across_scenes(picked, counts), seconds)
+            )
         scenes = sorted({scene_of(n) for p in everything for n in p})
         models = []
         for scene in scenes if not args.no_reconstruct else []:

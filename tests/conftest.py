@@ -72,6 +72,15 @@ def make_texture(height: int = 240, width: int = 320, seed: int = 0) -> np.ndarr
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
+def rotate_clockwise(image: np.ndarray, points: np.ndarray, quarter_turns: int):
+    """Rotate an image and points by 90 degrees clockwise on screen, ``quarter_turns`` times."""
+    for _ in range(quarter_turns):
+        h = image.shape[0]
+        image = np.ascontiguousarray(np.rot90(image, -1))
+        points = np.stack([h - 1 - points[:, 1], points[:, 0]], axis=1)  # (x, y) -> (h-1-y, x)
+    return image, points
+
+
 def blob_image(
     points: np.ndarray, size: tuple[int, int] = (480, 360), sigma: float = 2.5
 ) -> np.ndarray:

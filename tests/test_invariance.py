@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from conftest import make_texture
+from conftest import make_texture, rotate_clockwise
 
 from giftcli.model.group_features import compute_group_features
 from giftcli.model.group_sampling import BLUR_KERNEL, BLUR_SIGMA, group_affine
@@ -45,15 +45,6 @@ def image() -> np.ndarray:
 @pytest.fixture(scope="module")
 def points() -> np.ndarray:
     return np.random.default_rng(0).uniform([0, 0], [127, 95], (200, 2))
-
-
-def rotate_clockwise(image: np.ndarray, points: np.ndarray, quarter_turns: int):
-    """Rotate an image and points by 90 degrees clockwise on screen, ``quarter_turns`` times."""
-    for _ in range(quarter_turns):
-        h = image.shape[0]
-        image = np.ascontiguousarray(np.rot90(image, -1))
-        points = np.stack([h - 1 - points[:, 1], points[:, 0]], axis=1)  # (x, y) -> (h-1-y, x)
-    return image, points
 
 
 def test_rotate_clockwise_moves_content_with_points(image):

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from conftest import make_texture
+from conftest import make_texture, rotate_clockwise
 
 from giftcli.model.descriptor_models import ModelSettings, build_model
 from giftcli.model.keypoint_patches import PatchReading, keypoint_patches, patch_features
@@ -22,18 +22,12 @@ SIZES = np.array([4.0, 6.0, 12.0, 20.0, 30.0])  # pyramid levels 0, 0, 1, 2, 2
 ANGLES = np.array([10.0, 100.0, 200.0, 300.0, 50.0])
 
 
-def turned(image: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The image turned clockwise on screen by 90 degrees, and where points go."""
-    xy_turned = np.stack([image.shape[0] - 1 - xy[:, 1], xy[:, 0]], 1)
-    return np.ascontiguousarray(np.rot90(image, -1)), xy_turned
-
-
 def test_a_patch_follows_its_keypoint_through_a_90_degree_turn() -> None:
     """The patch of a keypoint turned with its image (OpenCV angle 90 degrees more) is
     the same patch, at every pyramid level (odd image sides: halving commutes with the
     turn); read upright, the patches differ."""
     image = make_texture(161, 225, seed=3)
-    image_t, xy_t = turned(image, XY)
+    image_t, xy_t = rotate_clockwise(image, XY, 1)
     p0 = keypoint_patches(image, XY, SIZES, ANGLES, READING)
     p1 = keypoint_patches(image_t, xy_t, SIZES, (ANGLES + 90.0) % 360, READING)
     assert p0.shape == (len(XY), 32, 32) and p0.dtype == np.float32
@@ -101,7 +95,7 @@ def test_gift_xf_descriptors_follow_a_90_degree_turn(gift_xf: Path) -> None:
     their image are the originals', far from the others'; gift-xf-s's patches stay upright."""
     model, _ = load_model("gift-xf", directory=gift_xf)
     image = make_texture(161, 225, seed=3)
-    image_t, xy_t = turned(image, XY)
+    image_t, xy_t = rotate_clockwise(image, XY, 1)
     d0 = model.describe(image, XY, SIZES, ANGLES)
     d1 = model.describe(image_t, xy_t, SIZES, (ANGLES + 90.0) % 360)
     cos = d0 @ d1.T

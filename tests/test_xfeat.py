@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-from conftest import SHIPPED_WEIGHTS, make_texture
+from conftest import SHIPPED_WEIGHTS, make_texture, rotate_clockwise
 
 from giftcli.cli import cli
 from giftcli.features.descriptors import load_descriptor
@@ -118,10 +118,9 @@ def test_gift_xf_windows_follow_a_90_degree_turn(random_weights_dir: Path) -> No
     in the original (90-degree warps are exact permutations), far from any other's."""
     model, _ = load_model("gift-xf", directory=random_weights_dir)
     image = make_texture(160, 224, seed=3)
-    turned = np.ascontiguousarray(np.rot90(image, -1))  # clockwise on screen
     xy = np.array([[80.0, 60.0], [140.0, 100.0], [110.0, 80.0], [60.0, 110.0], [170.0, 50.0]])
     sizes, angles = np.array([4.0, 6.0, 9.0, 5.0, 12.0]), np.array([10.0, 100, 200, 300, 50])
-    xy_turned = np.stack([image.shape[0] - 1 - xy[:, 1], xy[:, 0]], 1)
+    turned, xy_turned = rotate_clockwise(image, xy, 1)
     g0 = model.window_features(image, xy, sizes, angles).flatten(1)
     g1 = model.window_features(turned, xy_turned, sizes, (angles + 90.0) % 360).flatten(1)
     dist = torch.cdist(g0, g1).numpy()
