@@ -8,6 +8,7 @@ scores, descriptors, and the descriptors at those points.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -147,3 +148,48 @@ def test_train_gift_xf_has_no_stage_1(tmp_path: Path) -> None:
     again = CliRunner().invoke(cli, [*args, "--stage1-from", str(tmp_path / "stage1.pt"), *tiny])
     assert again.exit_code == 2
     assert "--model gift-xf: its backbone is pretrained" in again.output
+
+
+def test_train_gift_xf_tunes_only_the_blocks_it_names(tmp_path: Path) -> None:
+    images = tmp_path / "images"
+    images.mkdir()
+    for i in range(2):
+        cv2.imwrite(str(images / f"img{i}.png"), make_texture(120, 160, seed=30 + i))
+    out = tmp_path / "w" / "gift-xf.pt"
+    args = ["train", str(images), "-o", str(out), "--model", "gift-xf", "--stage2-steps", "2"]
+    tiny = ["--width", "96", "--height", "72", "--num-points", "16", "--batch-size", "1", "-q"]
+    tune = ["--tune-backbone-block", "block_fusion", "--backbone-lr-scale", "0.5"]
+    result = CliRunner().invoke(cli, [*args, *tiny, *tune, "--run-dir", str(tmp_path / "run")])
+    assert result.exit_code == 0, result.output
+    stored = torch.load(out, weights_only=True)
+    tuned_keys = {k for k in stored if k.startswith(BACKBONE_PREFIX)}
+    fusion = BACKBONE_PREFIX + "net.block_fusion."
+    assert tuned_keys and all(k.startswith(fusion) for k in tuned_keys)
+    model, _ = load_model("gift-xf", directory=out.parent)
+    assert model.settings.tuned_blocks == ("block_fusion",)
+    published, _ = load_xfeat_state()
+    net = model.extractor.net.state_dict()
+    changed = [k for k, v in published.items() if not torch.equal(net[k], v)]
+    # the fusion convolutions learned; every other block and all BatchNorm statistics
+    # (the tuned block's too: it trains in eval mode) are XFeat's
+    assert "block_fusion.2.weight" in changed
+    assert all(k.startswith("block_fusion.") and "running" not in k for k in changed), changed
+
+    del stored[next(iter(tuned_keys))]  # a file that lost a tuned weight is refused
+    torch.save(stored, out)
+    manifest = read_manifest(out.parent)
+    manifest["gift-xf"]["sha256"] = hashlib.sha256(out.read_bytes()).hexdigest()
+    (out.parent / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(WeightsError, match="gift-xf.pt: lacks weights of its tuned backbone"):
+        load_model("gift-xf", directory=out.parent)
+
+
+def test_tuning_blocks_needs_a_pretrained_backbone(tmp_path: Path) -> None:
+    images = tmp_path / "images"
+    images.mkdir()
+    for i in range(2):
+        cv2.imwrite(str(images / f"img{i}.png"), make_texture(120, 160, seed=40 + i))
+    args = ["train", str(images), "-o", str(tmp_path / "gift-dw.pt"), "--model", "gift-dw"]
+    result = CliRunner().invoke(cli, [*args, "--tune-backbone-block", "block5", "-q"])
+    assert result.exit_code == 2
+    assert "pretrained backbone" in result.output

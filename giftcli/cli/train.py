@@ -9,6 +9,7 @@ import click
 from ..features.presets import DEFAULT_SETTINGS
 from ..model.group_sampling import BLURS
 from ..model.weights import ARCHITECTURES
+from ..model.xfeat import DESCRIPTOR_BLOCKS
 from ..training.homography_modes import MOTION_MIXES
 from ..training.samples import DOG_SIZES
 from ..training.triplet_loss import MINING_RULES
@@ -152,6 +153,21 @@ from .policy import fail, logger, setup_logging, usage_error
     "embedding alone) [default: the architecture's]",
 )
 @click.option(
+    "--tune-backbone-block",
+    "tune_blocks",
+    type=click.Choice(DESCRIPTOR_BLOCKS),
+    multiple=True,
+    help="gift-xf: also train this block of XFeat's network in stage 2 (repeatable; "
+    "the weights file then carries it) [default: the backbone stays frozen]",
+)
+@click.option(
+    "--backbone-lr-scale",
+    type=click.FloatRange(min=0.0, min_open=True),
+    default=0.1,
+    show_default=True,
+    help="gift-xf: the tuned blocks' learning rate as a fraction of the group CNNs'",
+)
+@click.option(
     "--window-sizes",
     type=str,
     default=None,
@@ -193,6 +209,8 @@ def train(
     window_blur: str | None,
     window_depth: int | None,
     centre_share: float | None,
+    tune_blocks: tuple[str, ...],
+    backbone_lr_scale: float,
     window_sizes: str | None,
     device: str,
     precision: str,
@@ -235,6 +253,8 @@ def train(
         window_blur=window_blur,
         window_depth=window_depth,
         centre_share=centre_share,
+        tune_blocks=tune_blocks,
+        backbone_lr_scale=backbone_lr_scale,
         precision=resolve_precision(precision, resolve_device(device)),
         sample=SampleConfig(
             width=width,
@@ -248,7 +268,7 @@ def train(
     )
     try:
         settings = config.model_settings()
-    except ValueError as e:  # window options for a model without detector windows
+    except ValueError as e:  # window or backbone options the model does not have
         usage_error(f"--model {model}: {e}")
     if stage1_from is not None and settings.pretrained_backbone:
         usage_error(f"--model {model}: its backbone is pretrained: --stage1-from does not apply")

@@ -14,7 +14,7 @@ from .group_sampling import GroupGrid
 from .group_windows import GroupWindow, select_windows, usable_depth, window_starts
 from .keypoint_patches import PatchReading, patch_features
 from .networks import BilinearGroupEmbedder, VanillaCNN, l2_normalize, normalize_image
-from .xfeat import XFeatBackbone
+from .xfeat import DESCRIPTOR_BLOCKS, XFeatBackbone
 
 BACKBONES = ("cnn", "xfeat")
 """The networks a GIFT model can run on its warps (:attr:`ModelSettings.backbone`)."""
@@ -40,6 +40,9 @@ class ModelSettings:
     ``patch`` puts the backbone's feature on a patch cut to each keypoint's frame in
     front of all that, with the cosine share it names
     (giftcli/model/keypoint_patches.py; a reading: it has no weights and is not trained).
+    ``tuned_blocks`` names blocks of a pretrained backbone that were trained here beside
+    the group CNNs (:data:`giftcli.model.xfeat.DESCRIPTOR_BLOCKS`): the model's weights
+    file carries them, and they replace the published ones.
     """
 
     kind: str
@@ -52,6 +55,7 @@ class ModelSettings:
     backbone: str = "cnn"
     centre_share: float = 0.0
     patch: PatchReading | None = None
+    tuned_blocks: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
@@ -60,6 +64,11 @@ class ModelSettings:
             raise ValueError(f"centre_share must be in [0, 1), got {self.centre_share}")
         if self.patch is not None and self.kind != "gift":
             raise ValueError(f"a patch reading needs a 'gift' model, not {self.kind!r}")
+        if self.tuned_blocks and not (self.kind == "gift" and self.pretrained_backbone):
+            raise ValueError("tuned backbone blocks need a 'gift' model on a pretrained backbone")
+        unknown = sorted(set(self.tuned_blocks) - set(DESCRIPTOR_BLOCKS))
+        if unknown:
+            raise ValueError(f"unknown backbone blocks {unknown}; choose from {DESCRIPTOR_BLOCKS}")
 
     @property
     def pretrained_backbone(self) -> bool:
@@ -81,6 +90,8 @@ class ModelSettings:
                 d["patch"] = self.patch.to_dict()
         if self.backbone != "cnn":  # manifests from before the setting stay as they were
             d["backbone"] = self.backbone
+        if self.tuned_blocks:
+            d["tuned_blocks"] = list(self.tuned_blocks)
         return d
 
     @classmethod
@@ -99,6 +110,7 @@ class ModelSettings:
             backbone=str(d.get("backbone", "cnn")),
             centre_share=float(d.get("centre_share", 0.0)),
             patch=PatchReading.from_dict(d.get("patch")),
+            tuned_blocks=tuple(str(b) for b in d.get("tuned_blocks", ())),
         )
 
 
@@ -133,8 +145,10 @@ class GIFTModel(nn.Module):
         angles: np.ndarray | None = None,
         batched: bool = True,
         dtype: torch.dtype = torch.float32,
+        grad: bool = False,
     ) -> torch.Tensor:
-        """(N, C, S, R) float32 group features of each keypoint's window (no grad)."""
+        """(N, C, S, R) float32 group features of each keypoint's window (with ``grad``,
+        differentiable in the backbone's trainable weights: ``tuned_blocks``)."""
         device = next(self.parameters()).device
         window = self.settings.window
         grid = window.sample_grid(self.grid)
@@ -142,7 +156,7 @@ class GIFTModel(nn.Module):
             height, width = image.shape[:2]
             depth = usable_depth(width, height, grid, self.extractor.stride)
             grid = replace(grid, num_scales=max(depth, window.span(self.grid)))
-        with torch.no_grad():
+        with torch.set_grad_enabled(grad):
             gfeats = compute_group_features(
                 self.extractor, image, keypoints, grid, device, batched=batched, dtype=dtype
             )
@@ -181,17 +195,40 @@ class GIFTModel(nn.Module):
         chunk = min(KEYPOINT_CHUNK, max(1, -(-len(gfeats) // job_slots(device))))
         chunks = map_jobs(lambda c: self.embedder(c.to(dtype)), gfeats.split(chunk), device)
         out = torch.cat(chunks) if chunks else gfeats.new_zeros(0, self.embedder.out_dim)
+        patches = self.patch_part(image, keypoints, sizes, angles)
+        return self.join(patches, out).cpu().numpy().astype(np.float32)
+
+    def patch_part(
+        self,
+        image: np.ndarray,
+        keypoints: np.ndarray,
+        sizes: np.ndarray | None,
+        angles: np.ndarray | None,
+        grad: bool = False,
+    ) -> torch.Tensor:
+        """(N, C) features on keypoint patches; (N, 0) without a patch reading. With
+        ``grad``, differentiable in the backbone's trainable weights (``tuned_blocks``).
+
+        A keypoint without a measured size gets the window's reference size; patches turn
+        with the detected angles iff the rotation window follows them.
+        """
         reading = self.settings.patch
-        if reading is not None:
-            window = self.settings.window
-            diameters = np.full(len(keypoints), window.reference_size, np.float32)
-            if sizes is not None:
-                diameters = np.where(sizes > 0, sizes, diameters)
-            turned = angles if window.follows_orientation(self.grid) else None
-            patches = patch_features(self.extractor, image, keypoints, diameters, turned, reading)
-            share = reading.share
-            out = torch.cat([share**0.5 * patches, (1.0 - share) ** 0.5 * out], dim=1)
-        return out.cpu().numpy().astype(np.float32)
+        if reading is None:
+            return torch.zeros(len(keypoints), 0, device=next(self.parameters()).device)
+        window = self.settings.window
+        diameters = np.full(len(keypoints), window.reference_size, np.float32)
+        if sizes is not None:
+            diameters = np.where(sizes > 0, sizes, diameters)
+        turned = angles if window.follows_orientation(self.grid) else None
+        return patch_features(self.extractor, image, keypoints, diameters, turned, reading, grad)
+
+    def join(self, patches: torch.Tensor, embedded: torch.Tensor) -> torch.Tensor:
+        """The descriptor: :meth:`patch_part` features before the embedder's output, at
+        the patch reading's cosine share."""
+        if patches.shape[1] == 0:
+            return embedded
+        share = self.settings.patch.share
+        return torch.cat([share**0.5 * patches, (1.0 - share) ** 0.5 * embedded], dim=1)
 
 
 class VCNNModel(nn.Module):

@@ -188,10 +188,17 @@ def load_xfeat_net(
 
 
 def trained_state(model: GIFTModel | VCNNModel) -> dict[str, torch.Tensor]:
-    """The weights a model ships: all of them, less a pretrained backbone's."""
+    """The weights a model ships: all of them, less a pretrained backbone's (but for its
+    blocks trained here, ``tuned_blocks``)."""
     state = model.state_dict()
-    if model.settings.kind == "gift" and model.settings.pretrained_backbone:
-        state = {k: v for k, v in state.items() if not k.startswith(BACKBONE_PREFIX)}
+    settings = model.settings
+    if settings.kind == "gift" and settings.pretrained_backbone:
+        tuned = tuple(f"{BACKBONE_PREFIX}net.{block}." for block in settings.tuned_blocks)
+        state = {
+            k: v
+            for k, v in state.items()
+            if not k.startswith(BACKBONE_PREFIX) or (tuned and k.startswith(tuned))
+        }
     return state
 
 
@@ -235,7 +242,12 @@ def load_model(
     state = _read_state(path, name)
     if settings.kind == "gift" and settings.pretrained_backbone:
         backbone, _ = load_xfeat_state(backbone_dir(directory))
-        state = {**{BACKBONE_PREFIX + "net." + k: v for k, v in backbone.items()}, **state}
+        backbone = {BACKBONE_PREFIX + "net." + k: v for k, v in backbone.items()}
+        tuned = tuple(f"{BACKBONE_PREFIX}net.{block}." for block in settings.tuned_blocks)
+        missing = sorted(k for k in backbone if tuned and k.startswith(tuned) and k not in state)
+        if missing:
+            raise WeightsError(f"{path}: lacks weights of its tuned backbone blocks: {missing}")
+        state = {**backbone, **state}  # the tuned blocks' weights replace XFeat's
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as e:

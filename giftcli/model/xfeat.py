@@ -36,6 +36,9 @@ INPUT_MULTIPLE = 32
 
 DIM = 64
 
+DESCRIPTOR_BLOCKS = ("block1", "block2", "block3", "block4", "block5", "block_fusion")
+"""The blocks of :class:`XFeatNet` that compute the descriptor map, input to output."""
+
 
 class BasicLayer(nn.Module):
     """Conv (no bias) -> BatchNorm (no affine, running statistics) -> ReLU.
@@ -123,6 +126,9 @@ class XFeatNet(nn.Module):
             *_mlp_block(512, 512),
             nn.Linear(512, 64),
         )
+        # Channels-last weights and maps: oneDNN's NHWC kernels run these thin layers
+        # about twice as fast on a CPU (loading a state dict keeps the layout).
+        self.to(memory_format=torch.channels_last)
 
     def normalize_input(self, images: torch.Tensor) -> torch.Tensor:
         """Channels averaged to one, then instance-normalised (no gradient, as trained)."""
@@ -131,6 +137,7 @@ class XFeatNet(nn.Module):
 
     def descriptor_map(self, x: torch.Tensor) -> torch.Tensor:
         """The raw 64-d map at 1/8 of a normalised (B, 1, H, W) input."""
+        x = x.contiguous(memory_format=torch.channels_last)  # as the weights (__init__)
         x2 = self.block2(self.block1(x) + self.skip1(x))
         x3 = self.block3(x2)
         x4 = self.block4(x3)

@@ -104,21 +104,36 @@ def stage2_terms(
     device,
     dtype,
 ):
-    """Descriptor triplet terms; ``detector`` windows are placed by simulated detections."""
+    """Descriptor triplet terms on whole descriptors (keypoint patches included);
+    ``detector`` windows are placed by simulated detections. Tuned backbone blocks
+    (``tuned_blocks``) get gradients through the group features and the patches."""
     n = len(sample.points0)
     sizes0 = angles0 = sizes1 = angles1 = None
     if model.settings.window.mode != "fixed":
         det = simulate_detections(sample, config, side_rng)
         sizes0, angles0, sizes1, angles1 = det.sizes0, det.angles0, det.sizes1, det.angles1
     points1 = np.concatenate([sample.points1, sample.grid1])
-    g0 = model.window_features(sample.image0, sample.points0, sizes0, angles0, dtype=dtype)
-    g1 = model.window_features(sample.image1, points1, sizes1, angles1, dtype=dtype)
+    grad = bool(model.settings.tuned_blocks)
+    g0 = model.window_features(
+        sample.image0, sample.points0, sizes0, angles0, dtype=dtype, grad=grad
+    )
+    g1 = model.window_features(sample.image1, points1, sizes1, angles1, dtype=dtype, grad=grad)
     g0, g1 = g0.to(dtype), g1.to(dtype)
+    p0 = model.patch_part(sample.image0, sample.points0, sizes0, angles0, grad)
+    p1 = model.patch_part(sample.image1, points1, sizes1, angles1, grad)
     with torch.no_grad():
-        cand = model.embedder(g1[n:])
-    e0, e1 = model.embedder(g0), model.embedder(g1[:n])
+        cand = model.join(p1[n:], model.embedder(g1[n:]))
+    e0 = model.join(p0, model.embedder(g0))
+    e1 = model.join(p1[:n], model.embedder(g1[:n]))
     return descriptor_terms(
-        e0, e1, cand, lambda sel: model.embedder(g1[n:][sel]), sample, radius, mining, device
+        e0,
+        e1,
+        cand,
+        lambda sel: model.join(p1[n:][sel], model.embedder(g1[n:][sel])),
+        sample,
+        radius,
+        mining,
+        device,
     )
 
 

@@ -7,7 +7,7 @@ triplet loss on the 128-d descriptors. ``gift-r`` reuses the stage-1 extractor o
 ``gift`` (``stage1_from``), as the authors share it. ``vcnn`` trains the baseline
 CNN with the descriptor loss for the same total number of steps. ``gift-xf`` has no
 stage 1: its backbone is XFeat's pretrained network, frozen, and stage 2 trains its
-group CNNs.
+group CNNs (with ``tune_blocks``, beside some of its blocks at a lower learning rate).
 
 Every run is seeded (sample k of a stage draws from ``rng([seed, stage, k])``), so a
 resumed run continues exactly; checkpoints keep model, optimiser, step and the best
@@ -88,6 +88,11 @@ class TrainConfig:
     """GIFT models: the share of the descriptor given to the backbone's feature at each
     keypoint's group element (:class:`giftcli.model.networks.BilinearGroupEmbedder`);
     None keeps the architecture's."""
+    tune_blocks: tuple[str, ...] = ()
+    """``gift-xf``: blocks of the pretrained backbone trained in stage 2 beside the group
+    CNNs (:data:`giftcli.model.xfeat.DESCRIPTOR_BLOCKS`); none: the backbone stays frozen."""
+    backbone_lr_scale: float = 0.1
+    """The tuned blocks' learning rate, as a fraction of the group CNNs'."""
     sample: SampleConfig = field(default_factory=SampleConfig)
 
     def model_settings(self) -> ModelSettings:
@@ -97,6 +102,8 @@ class TrainConfig:
             if settings.kind != "gift":
                 raise ValueError(f"{self.model} has no group embedder: --centre-share is for gift")
             settings = replace(settings, centre_share=self.centre_share)
+        if self.tune_blocks:
+            settings = replace(settings, tuned_blocks=tuple(self.tune_blocks))
         asked = {
             "mode": self.window_mode,
             "reference_size": self.window_reference_size,
@@ -120,6 +127,22 @@ class TrainConfig:
         d = asdict(self)
         d["sample"]["modes"] = {m["name"]: m["probability"] for m in d["sample"]["modes"]}
         return d
+
+
+class _TunedStage(torch.nn.Module):
+    """What stage 2 trains when it tunes backbone blocks: the embedder and those blocks
+    (checkpointed together). The blocks stay in eval mode: their BatchNorm keeps XFeat's
+    running statistics."""
+
+    def __init__(self, embedder: torch.nn.Module, net: torch.nn.Module, settings) -> None:
+        super().__init__()
+        self.embedder = embedder
+        self.blocks = torch.nn.ModuleDict({b: getattr(net, b) for b in settings.tuned_blocks})
+
+    def train(self, mode: bool = True) -> _TunedStage:
+        super().train(mode)
+        self.blocks.eval()
+        return self
 
 
 class _StageDescriptor:
@@ -229,7 +252,7 @@ class Trainer:
                 lr = learning_rate(step, steps, cfg.lr_max, cfg.lr_min)
                 radius = exclusion_radius(step, steps)
                 for group in optim.param_groups:
-                    group["lr"] = lr
+                    group["lr"] = lr * group.get("lr_scale", 1.0)
                 module.train()
                 pos, neg, act = [], [], []
                 for b in range(cfg.batch_size):
@@ -350,10 +373,22 @@ class Trainer:
                     self.run_dir / "stage1-extractor.pt", {"model": model.extractor.state_dict()}
                 )
             model.extractor.requires_grad_(False)
+            trained, params = model.embedder, [{"params": list(model.embedder.parameters())}]
+            if self.settings.tuned_blocks:
+                trained = _TunedStage(model.embedder, model.extractor.net, self.settings)
+                params.append(
+                    {"params": list(trained.blocks.parameters()), "lr_scale": cfg.backbone_lr_scale}
+                )
+                trained.blocks.requires_grad_(True)
+                logger.info(
+                    "stage 2 also tunes XFeat's %s at %g x the learning rate",
+                    ", ".join(self.settings.tuned_blocks),
+                    cfg.backbone_lr_scale,
+                )
             scores["stage2"] = self._run_stage(
                 "stage2",
-                model.embedder,
-                model.embedder.parameters(),
+                trained,
+                params,
                 cfg.stage2_steps,
                 lambda s, r, m, side: stage2_terms(
                     model, s, r, m, side, cfg.sample, self.device, dtype
@@ -361,7 +396,7 @@ class Trainer:
                 lambda img, kp: model.describe(img, kp.xy, kp.sizes, kp.angles, dtype=dtype),
                 resume,
             )
-            self._finish_stage("stage2", model.embedder)
+            self._finish_stage("stage2", trained)
         model.eval()
         provenance = {
             "config": cfg.to_dict(),
