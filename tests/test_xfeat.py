@@ -193,3 +193,18 @@ def test_tuning_blocks_needs_a_pretrained_backbone(tmp_path: Path) -> None:
     result = CliRunner().invoke(cli, [*args, "--tune-backbone-block", "block5", "-q"])
     assert result.exit_code == 2
     assert "pretrained backbone" in result.output
+
+
+@pytest.mark.parametrize("size", [(32, 32), (64, 64), (96, 64), (128, 160)])
+def test_centre_cells_equal_the_whole_maps(size: tuple[int, int]) -> None:
+    """The fusion block run on the centre's reach alone gives the full map's centre."""
+    backbone = XFeatBackbone()
+    backbone.net.load_state_dict(load_xfeat_state()[0])
+    backbone.eval()
+    x = torch.rand(3, 1, *size, generator=torch.Generator().manual_seed(size[0])) * 2 - 1
+    with torch.no_grad():
+        full = backbone(x)
+        centre = backbone(x, centre=True)
+    r, c = full.shape[2] // 2 - 1, full.shape[3] // 2 - 1
+    assert centre.shape == (3, 64, 2, 2)
+    torch.testing.assert_close(centre, full[:, :, r : r + 2, c : c + 2], rtol=0, atol=1e-6)

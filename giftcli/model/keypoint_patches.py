@@ -114,18 +114,15 @@ def patch_features(
     reading: PatchReading,
     grad: bool = False,
 ) -> torch.Tensor:
-    """(N, C) unit features: ``backbone`` (an :class:`giftcli.model.xfeat.XFeatBackbone`,
-    or any network taking ``normalize_image``'s scaling to a stride-``backbone.stride``
-    map) at the centre of each keypoint's patch (the mean of the four map cells around
-    it), on the backbone's device; with ``grad``, differentiable in its trainable weights."""
+    """(N, C) unit features: ``backbone`` (an :class:`giftcli.model.xfeat.XFeatBackbone`)
+    at the centre of each keypoint's patch (the mean of the four map cells around it),
+    on the backbone's device; with ``grad``, differentiable in its trainable weights."""
     device = next(backbone.parameters()).device
     patches = keypoint_patches(image, xy, diameters, angles_deg, reading)
-    centre = reading.size // backbone.stride // 2
     out = []
     with torch.set_grad_enabled(grad):
         for start in range(0, len(patches), PATCH_BATCH):
             batch = torch.from_numpy(patches[start : start + PATCH_BATCH]).to(device)[:, None]
-            fmap = backbone((batch * 255.0 - 127.0) / 128.0)  # normalize_image's scaling
-            cells = fmap[:, :, centre - 1 : centre + 1, centre - 1 : centre + 1]
+            cells = backbone((batch * 255.0 - 127.0) / 128.0, centre=True)  # normalize_image's
             out.append(l2_normalize(cells.mean((2, 3))))
     return torch.cat(out) if out else torch.zeros(0, backbone.out_channels, device=device)

@@ -135,8 +135,10 @@ class XFeatNet(nn.Module):
         with torch.no_grad():
             return self.norm(images.mean(dim=1, keepdim=True))
 
-    def descriptor_map(self, x: torch.Tensor) -> torch.Tensor:
-        """The raw 64-d map at 1/8 of a normalised (B, 1, H, W) input."""
+    def descriptor_map(self, x: torch.Tensor, centre: bool = False) -> torch.Tensor:
+        """The raw 64-d map at 1/8 of a normalised (B, 1, H, W) input; with ``centre``,
+        only its 2 x 2 centre cells (H and W multiples of 16), exactly: the fusion block
+        (two 3 x 3 layers) then runs on the cells those depend on alone."""
         x = x.contiguous(memory_format=torch.channels_last)  # as the weights (__init__)
         x2 = self.block2(self.block1(x) + self.skip1(x))
         x3 = self.block3(x2)
@@ -145,13 +147,26 @@ class XFeatNet(nn.Module):
         size = x3.shape[-2:]
         x4 = F.interpolate(x4, size, mode="bilinear")
         x5 = F.interpolate(x5, size, mode="bilinear")
-        return self.block_fusion(x3 + x4 + x5)
+        fused = x3 + x4 + x5
+        if not centre:
+            return self.block_fusion(fused)
+        (top, bottom), (left, right) = (_centre_reach(n) for n in size)
+        out = self.block_fusion(fused[:, :, top:bottom, left:right])
+        r, c = size[0] // 2 - 1 - top, size[1] // 2 - 1 - left
+        return out[:, :, r : r + 2, c : c + 2]
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         x = self.normalize_input(images)
         feats = self.descriptor_map(x)
         logits = self.keypoint_head(space_to_depth(x, STRIDE))
         return feats, logits, self.heatmap_head(feats)
+
+
+def _centre_reach(cells: int) -> tuple[int, int]:
+    """The span of map cells that the 2 centre cells of ``cells`` read through two 3 x 3
+    layers (beyond the map, both read the same zero padding)."""
+    first = cells // 2 - 1
+    return max(0, first - 2), min(cells, first + 4)
 
 
 def space_to_depth(x: torch.Tensor, block: int) -> torch.Tensor:
@@ -253,11 +268,12 @@ class XFeatBackbone(nn.Module):
         self.net.eval()
         return self
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, centre: bool = False) -> torch.Tensor:
+        """The map; with ``centre``, its 2 x 2 centre cells only (``descriptor_map``)."""
         net = self.net
         normalized = net.normalize_input((x.float() * 128.0 + 127.0) / 255.0)
         h, w = normalized.shape[-2:]
         pad_h, pad_w = -h % INPUT_MULTIPLE, -w % INPUT_MULTIPLE
         if pad_h or pad_w:  # zeros: the image's mean, as the convolutions' own padding
             normalized = F.pad(normalized, (0, pad_w, 0, pad_h))
-        return l2_normalize(net.descriptor_map(normalized))
+        return l2_normalize(net.descriptor_map(normalized, centre))
