@@ -244,3 +244,36 @@ def test_drawn_sizes_follow_their_quantile_table() -> None:
     # a two-entry table is log-uniform: its log2 has the mean and spread of a uniform
     logs = np.log2(draw_sizes((2.0, 32.0), 200_000, rng))
     assert abs(logs.mean() - 3.0) < 0.01 and abs(logs.std() - 4 / np.sqrt(12)) < 0.01
+
+
+def test_stage2_distances_are_those_of_the_descriptors_describe_writes(tmp_path, texture) -> None:
+    """gift-xf's loss sees its whole descriptor: keypoint patch, window centre, embedding."""
+    import cv2
+
+    from giftcli.model.descriptor_models import build_model
+    from giftcli.model.weights import ARCHITECTURES, load_xfeat_state
+    from giftcli.training.loss_terms import stage2_terms
+
+    paths = []
+    for i in range(2):
+        p = tmp_path / f"{i}.png"
+        cv2.imwrite(str(p), np.roll(texture, 41 * i, axis=1)[:, :, ::-1])
+        paths.append(p)
+    cfg = SampleConfig(width=160, height=128, num_points=24, grid_interval=16)
+    sample = make_sample(ImagePool(paths, 320), 0, cfg, np.random.default_rng(5), GIFT_GRID)
+    assert sample is not None
+    torch.manual_seed(0)
+    model = build_model(ARCHITECTURES["gift-xf"])
+    model.extractor.net.load_state_dict(load_xfeat_state()[0])
+    model.eval()
+    mining = (0.5, "random", torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        d_pos2, _, _ = stage2_terms(
+            model, sample, 2.0, mining, np.random.default_rng(6), cfg, "cpu", torch.float32
+        )
+    det = simulate_detections(sample, cfg, np.random.default_rng(6))
+    n = len(sample.points0)
+    e0 = model.describe(sample.image0, sample.points0, det.sizes0, det.angles0)
+    e1 = model.describe(sample.image1, sample.points1, det.sizes1[:n], det.angles1[:n])
+    assert e0.shape[1] == 64 + 64 + 128
+    np.testing.assert_allclose(d_pos2.numpy(), ((e0 - e1) ** 2).sum(1), atol=1e-4)
