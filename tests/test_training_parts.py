@@ -173,7 +173,8 @@ def test_schedules_follow_the_reference_shape() -> None:
     assert exclusion_radius(total, total) == pytest.approx(1.0)
 
 
-def test_sample_correspondences_follow_the_homography(tmp_path, texture) -> None:
+def texture_pool(tmp_path, texture: np.ndarray) -> ImagePool:
+    """A training pool of two shifted copies of the texture."""
     import cv2
 
     paths = []
@@ -181,8 +182,12 @@ def test_sample_correspondences_follow_the_homography(tmp_path, texture) -> None
         p = tmp_path / f"{i}.png"
         cv2.imwrite(str(p), np.roll(texture, 37 * i, axis=1)[:, :, ::-1])
         paths.append(p)
+    return ImagePool(paths, max_side=320)
+
+
+def test_sample_correspondences_follow_the_homography(tmp_path, texture) -> None:
     cfg = SampleConfig(width=160, height=120, num_points=64, label_noise_px=3.0, grid_interval=8)
-    pool = ImagePool(paths, max_side=320)
+    pool = texture_pool(tmp_path, texture)
     sample = make_sample(pool, 0, cfg, np.random.default_rng(3), GIFT_GRID)
     assert sample is not None
     assert sample.image0.shape == sample.image1.shape == (120, 160, 3)
@@ -215,15 +220,8 @@ def test_sample_correspondences_follow_the_homography(tmp_path, texture) -> None
 
 def test_sample_offsets_use_the_grid_steps(tmp_path, texture) -> None:
     """The stage-1 alignment counts rotations in the grid's own step, not a fixed 45 deg."""
-    import cv2
-
-    paths = []
-    for i in range(2):
-        p = tmp_path / f"{i}.png"
-        cv2.imwrite(str(p), np.roll(texture, 37 * i, axis=1)[:, :, ::-1])
-        paths.append(p)
     cfg = SampleConfig(width=160, height=120, num_points=64, modes=MOTION_MIXES["wide-full"])
-    pool = ImagePool(paths, max_side=320)
+    pool = texture_pool(tmp_path, texture)
     grid = GroupGrid(num_scales=3, scale_step=0.7, rotations_deg=(-10.0, 0.0, 10.0))
     differs = False
     for seed in range(4):
@@ -248,19 +246,14 @@ def test_drawn_sizes_follow_their_quantile_table() -> None:
 
 def test_stage2_distances_are_those_of_the_descriptors_describe_writes(tmp_path, texture) -> None:
     """gift-xf's loss sees its whole descriptor: keypoint patch, window centre, embedding."""
-    import cv2
-
     from giftcli.model.descriptor_models import build_model
     from giftcli.model.weights import ARCHITECTURES, load_xfeat_state
     from giftcli.training.loss_terms import stage2_terms
 
-    paths = []
-    for i in range(2):
-        p = tmp_path / f"{i}.png"
-        cv2.imwrite(str(p), np.roll(texture, 41 * i, axis=1)[:, :, ::-1])
-        paths.append(p)
     cfg = SampleConfig(width=160, height=128, num_points=24, grid_interval=16)
-    sample = make_sample(ImagePool(paths, 320), 0, cfg, np.random.default_rng(5), GIFT_GRID)
+    sample = make_sample(
+        texture_pool(tmp_path, texture), 0, cfg, np.random.default_rng(5), GIFT_GRID
+    )
     assert sample is not None
     torch.manual_seed(0)
     model = build_model(ARCHITECTURES["gift-xf"])

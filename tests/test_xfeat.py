@@ -130,36 +130,41 @@ def test_gift_xf_windows_follow_a_90_degree_turn(random_weights_dir: Path) -> No
     assert others.min() > 0.5, others  # measured 1.6-1.9
 
 
-def test_train_gift_xf_has_no_stage_1(tmp_path: Path) -> None:
+TINY = ["--width", "96", "--height", "72", "--num-points", "16", "--batch-size", "1", "-q"]
+"""``gift train`` options for a run of seconds."""
+
+
+def training_images(tmp_path: Path, seed: int) -> Path:
+    """A folder of two 160 x 120 textures to train on."""
     images = tmp_path / "images"
     images.mkdir()
     for i in range(2):
-        cv2.imwrite(str(images / f"img{i}.png"), make_texture(120, 160, seed=20 + i))
+        cv2.imwrite(str(images / f"img{i}.png"), make_texture(120, 160, seed=seed + i))
+    return images
+
+
+def test_train_gift_xf_has_no_stage_1(tmp_path: Path) -> None:
+    images = training_images(tmp_path, seed=20)
     out = tmp_path / "w" / "gift-xf.pt"
     args = ["train", str(images), "-o", str(out), "--model", "gift-xf", "--stage2-steps", "2"]
-    tiny = ["--width", "96", "--height", "72", "--num-points", "16", "--batch-size", "1", "-q"]
-    result = CliRunner().invoke(cli, [*args, "--run-dir", str(tmp_path / "run"), *tiny])
+    result = CliRunner().invoke(cli, [*args, "--run-dir", str(tmp_path / "run"), *TINY])
     assert result.exit_code == 0, result.output
     log = (tmp_path / "run" / "log.csv").read_text().splitlines()
     assert [row.split(",")[0] for row in log[1:]] == ["stage2", "stage2"]
     model, _ = load_model("gift-xf", directory=out.parent)
     assert model.settings.backbone == "xfeat"
     shutil.copy(out, tmp_path / "stage1.pt")
-    again = CliRunner().invoke(cli, [*args, "--stage1-from", str(tmp_path / "stage1.pt"), *tiny])
+    again = CliRunner().invoke(cli, [*args, "--stage1-from", str(tmp_path / "stage1.pt"), *TINY])
     assert again.exit_code == 2
     assert "--model gift-xf: its backbone is pretrained" in again.output
 
 
 def test_train_gift_xf_tunes_only_the_blocks_it_names(tmp_path: Path) -> None:
-    images = tmp_path / "images"
-    images.mkdir()
-    for i in range(2):
-        cv2.imwrite(str(images / f"img{i}.png"), make_texture(120, 160, seed=30 + i))
+    images = training_images(tmp_path, seed=30)
     out = tmp_path / "w" / "gift-xf.pt"
     args = ["train", str(images), "-o", str(out), "--model", "gift-xf", "--stage2-steps", "2"]
-    tiny = ["--width", "96", "--height", "72", "--num-points", "16", "--batch-size", "1", "-q"]
     tune = ["--tune-backbone-block", "block_fusion", "--backbone-lr-scale", "0.5"]
-    result = CliRunner().invoke(cli, [*args, *tiny, *tune, "--run-dir", str(tmp_path / "run")])
+    result = CliRunner().invoke(cli, [*args, *TINY, *tune, "--run-dir", str(tmp_path / "run")])
     assert result.exit_code == 0, result.output
     stored = torch.load(out, weights_only=True)
     tuned_keys = {k for k in stored if k.startswith(BACKBONE_PREFIX)}
@@ -185,10 +190,7 @@ def test_train_gift_xf_tunes_only_the_blocks_it_names(tmp_path: Path) -> None:
 
 
 def test_tuning_blocks_needs_a_pretrained_backbone(tmp_path: Path) -> None:
-    images = tmp_path / "images"
-    images.mkdir()
-    for i in range(2):
-        cv2.imwrite(str(images / f"img{i}.png"), make_texture(120, 160, seed=40 + i))
+    images = training_images(tmp_path, seed=40)
     args = ["train", str(images), "-o", str(tmp_path / "gift-dw.pt"), "--model", "gift-dw"]
     result = CliRunner().invoke(cli, [*args, "--tune-backbone-block", "block5", "-q"])
     assert result.exit_code == 2
