@@ -10,8 +10,10 @@ by side in threads (giftcli/runtime/thread_jobs.py) and with PyTorch's InstanceN
 instead of the fused native kernel (giftcli/model/fused_norm.py), gift-xf (the same group on
 XFeat's backbone, and its upright reading gift-xf-s), XFeat alone (its descriptors at the
 keypoints, and its own detect + describe), OpenCV SIFT, and the machine's
-float32 matmul rate. The CNN's FLOPs are counted from its layer shapes. Weights are
-seeded random ones (XFeat's are the published ones): speed does not depend on them.
+float32 matmul rate. gift-xf's and gift-xf-s's time over gift-dw's is timed apart, the
+three describes in turn round by round (a single row drifts over a run on a shared
+machine). The CNN's FLOPs are counted from its layer shapes. Weights are seeded random
+ones (XFeat's are the published ones): speed does not depend on them.
 Then the folder throughput: whole ``gift extract`` processes (start-up included) over
 ``--folder-images`` 480x360 photos from data/ for gift fp32, gift bf16 and sift.
 
@@ -87,6 +89,27 @@ def timed(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
         fn()
         times.append(time.perf_counter() - start)
     return statistics.median(times), min(times)
+
+
+def interleaved_ratios(
+    fns: dict[str, Callable[[], object]], base: str, rounds: int
+) -> dict[str, tuple[float, float, float]]:
+    """Median, min and max over ``rounds`` of each function's time divided by ``base``'s,
+    all timed in turn within each round (after one warm-up call each), so that the
+    machine's drift over a run cancels out of the ratio."""
+    for fn in fns.values():
+        fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    ratios = {}
+    for name in fns:
+        per_round = [t / b for t, b in zip(times[name], times[base], strict=True)]
+        ratios[name] = (statistics.median(per_round), min(per_round), max(per_round))
+    return ratios
 
 
 def cnn_flops(cnn: VanillaCNN, sizes: list[tuple[int, int]]) -> float:
@@ -278,6 +301,15 @@ def main() -> None:
     rows["OpenCV SIFT detect+describe"] = timed(
         lambda: sift.detectAndCompute(gray, None), args.repeats
     )
+    describes = {
+        name: functools.partial(model.describe, image, dog.xy, dog.sizes, dog.angles)
+        for name, model in (
+            ("gift-dw", windowed),
+            ("gift-xf", on_xfeat),
+            ("gift-xf-s", upright_xfeat),
+        )
+    }
+    ratios = interleaved_ratios(describes, "gift-dw", max(3, args.repeats))
     rates = matmul_rates(args.repeats)
     matmul = max(rates.values())
     throughput = folder_throughput(args.folder_images, args.threads) if args.folder_images else {}
@@ -311,12 +343,14 @@ def main() -> None:
         f"bf16 describe: {1e3 * bf16_total:.0f} ms = {bf16_total / fp32_total:.2f} of fp32 "
         "(bars: AMX <= 0.33 and <= 150 ms; AVX-512-BF16 only <= 0.67)"
     )
-    dw_total = rows["gift-dw describe (11x8 group), fp32"][0]
-    xf_total = rows["gift-xf describe (11x8 group, XFeat), fp32"][0]
-    print(
-        f"gift-xf describe: {1e3 * xf_total:.0f} ms = {xf_total / dw_total:.2f} of gift-dw's "
-        "(bar: <= 0.5)"
-    )
+    rounds = max(3, args.repeats)
+    for name in ("gift-xf", "gift-xf-s"):
+        median, low, high = ratios[name]
+        bar = " (bar: <= 0.5)" if name == "gift-xf" else ""
+        print(
+            f"{name} describe / gift-dw's, fp32, timed in turn over {rounds} rounds: "
+            f"{median:.2f} ({low:.2f}-{high:.2f}){bar}"
+        )
     for label, rate in throughput.items():
         print(
             f"folder throughput, gift extract ({args.folder_images} photos 480x360, "

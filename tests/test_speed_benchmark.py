@@ -27,6 +27,7 @@ def test_speed_benchmark_reports_every_stage():
         "gift-dw describe",
         "passes in order",
         "bf16 describe:",
+        "gift-xf describe / gift-dw's, fp32, timed in turn over 3 rounds: ",
         "CPU: ",
     ):
         assert row in result.stdout

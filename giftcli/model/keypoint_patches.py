@@ -19,13 +19,16 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..runtime.thread_jobs import job_slots, map_jobs
 from .networks import l2_normalize
 
 PATCH_MULTIPLE = 32
 """Patch sides are multiples of this (XFeat's input multiple: no padding inside a patch)."""
 
 PATCH_BATCH = 256
-"""Patches per backbone pass: bounds memory for dense keypoint sets."""
+"""Patches per backbone pass at most: bounds memory for dense keypoint sets (fewer when
+that gives each job slot a batch: the passes, cutting included, run side by side in
+threads, :mod:`giftcli.runtime.thread_jobs`)."""
 
 
 @dataclass(frozen=True)
@@ -118,11 +121,16 @@ def patch_features(
     at the centre of each keypoint's patch (the mean of the four map cells around it),
     on the backbone's device; with ``grad``, differentiable in its trainable weights."""
     device = next(backbone.parameters()).device
-    patches = keypoint_patches(image, xy, diameters, angles_deg, reading)
-    out = []
-    with torch.set_grad_enabled(grad):
-        for start in range(0, len(patches), PATCH_BATCH):
-            batch = torch.from_numpy(patches[start : start + PATCH_BATCH]).to(device)[:, None]
-            cells = backbone((batch * 255.0 - 127.0) / 128.0, centre=True)  # normalize_image's
-            out.append(l2_normalize(cells.mean((2, 3))))
+    size = min(PATCH_BATCH, max(1, -(-len(xy) // job_slots(device))))  # a batch per slot
+
+    def centre_features(start: int) -> torch.Tensor:
+        part = slice(start, start + size)
+        turns = None if angles_deg is None else angles_deg[part]
+        patches = keypoint_patches(image, xy[part], diameters[part], turns, reading)
+        batch = torch.from_numpy(patches).to(device)[:, None]
+        cells = backbone((batch * 255.0 - 127.0) / 128.0, centre=True)  # normalize_image's
+        return l2_normalize(cells.mean((2, 3)))
+
+    with torch.set_grad_enabled(grad):  # batches side by side in threads, without grad
+        out = map_jobs(centre_features, range(0, len(xy), size), device)
     return torch.cat(out) if out else torch.zeros(0, backbone.out_channels, device=device)
