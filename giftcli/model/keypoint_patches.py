@@ -73,7 +73,22 @@ def keypoint_patches(
     angles_deg: np.ndarray | None,
     reading: PatchReading,
 ) -> np.ndarray:
-    """(N, size, size) float32 grey patches in [0, 1], one per keypoint.
+    """(N, size, size) float32 grey patches in [0, 1], one per keypoint (:func:`cut_patches`
+    from the image's :func:`gray_pyramid`).
+    """
+    pyramid = gray_pyramid(image, reading.size // 4)
+    return cut_patches(pyramid, xy, diameters, angles_deg, reading)
+
+
+def cut_patches(
+    pyramid: list[np.ndarray],
+    xy: np.ndarray,
+    diameters: np.ndarray,
+    angles_deg: np.ndarray | None,
+    reading: PatchReading,
+) -> np.ndarray:
+    """(N, size, size) float32 grey patches in [0, 1], one per keypoint, from the
+    image's :func:`gray_pyramid` (its smallest side at least ``size / 4``).
 
     Patch pixel (u, v) (centre at ((size - 1) / 2, (size - 1) / 2)) maps to the image
     point ``xy + f R(angle) ((u, v) - centre)``, with ``f = extent * diameter / size``
@@ -86,7 +101,6 @@ def keypoint_patches(
     out = np.empty((len(xy), size, size), np.float32)
     if len(xy) == 0:
         return out
-    pyramid = gray_pyramid(image, size // 4)
     half = (size - 1) / 2.0
     for i, ((x, y), diameter) in enumerate(zip(xy, diameters, strict=True)):
         f = reading.extent * float(diameter) / size
@@ -122,11 +136,12 @@ def patch_features(
     on the backbone's device; with ``grad``, differentiable in its trainable weights."""
     device = next(backbone.parameters()).device
     size = min(PATCH_BATCH, max(1, -(-len(xy) // job_slots(device))))  # a batch per slot
+    pyramid = gray_pyramid(image, reading.size // 4)
 
     def centre_features(start: int) -> torch.Tensor:
         part = slice(start, start + size)
         turns = None if angles_deg is None else angles_deg[part]
-        patches = keypoint_patches(image, xy[part], diameters[part], turns, reading)
+        patches = cut_patches(pyramid, xy[part], diameters[part], turns, reading)
         batch = torch.from_numpy(patches).to(device)[:, None]
         cells = backbone((batch * 255.0 - 127.0) / 128.0, centre=True)  # normalize_image's
         return l2_normalize(cells.mean((2, 3)))

@@ -187,17 +187,22 @@ def load_xfeat_net(
     return net.to(device).eval(), digest
 
 
+def _tuned_prefixes(settings: ModelSettings) -> tuple[str, ...]:
+    """State-dict key prefixes of the backbone blocks a model trained (``tuned_blocks``)."""
+    return tuple(f"{BACKBONE_PREFIX}net.{block}." for block in settings.tuned_blocks)
+
+
 def trained_state(model: GIFTModel | VCNNModel) -> dict[str, torch.Tensor]:
     """The weights a model ships: all of them, less a pretrained backbone's (but for its
     blocks trained here, ``tuned_blocks``)."""
     state = model.state_dict()
     settings = model.settings
     if settings.kind == "gift" and settings.pretrained_backbone:
-        tuned = tuple(f"{BACKBONE_PREFIX}net.{block}." for block in settings.tuned_blocks)
+        tuned = _tuned_prefixes(settings)
         state = {
             k: v
             for k, v in state.items()
-            if not k.startswith(BACKBONE_PREFIX) or (tuned and k.startswith(tuned))
+            if not k.startswith(BACKBONE_PREFIX) or k.startswith(tuned)
         }
     return state
 
@@ -243,8 +248,8 @@ def load_model(
     if settings.kind == "gift" and settings.pretrained_backbone:
         backbone, _ = load_xfeat_state(backbone_dir(directory))
         backbone = {BACKBONE_PREFIX + "net." + k: v for k, v in backbone.items()}
-        tuned = tuple(f"{BACKBONE_PREFIX}net.{block}." for block in settings.tuned_blocks)
-        missing = sorted(k for k in backbone if tuned and k.startswith(tuned) and k not in state)
+        tuned = _tuned_prefixes(settings)
+        missing = sorted(k for k in backbone if k.startswith(tuned) and k not in state)
         if missing:
             raise WeightsError(f"{path}: lacks weights of its tuned backbone blocks: {missing}")
         state = {**backbone, **state}  # the tuned blocks' weights replace XFeat's

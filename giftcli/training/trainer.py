@@ -134,10 +134,12 @@ class _TunedStage(torch.nn.Module):
     (checkpointed together). The blocks stay in eval mode: their BatchNorm keeps XFeat's
     running statistics."""
 
-    def __init__(self, embedder: torch.nn.Module, net: torch.nn.Module, settings) -> None:
+    def __init__(
+        self, embedder: torch.nn.Module, net: torch.nn.Module, blocks: tuple[str, ...]
+    ) -> None:
         super().__init__()
         self.embedder = embedder
-        self.blocks = torch.nn.ModuleDict({b: getattr(net, b) for b in settings.tuned_blocks})
+        self.blocks = torch.nn.ModuleDict({b: getattr(net, b) for b in blocks})
 
     def train(self, mode: bool = True) -> _TunedStage:
         super().train(mode)
@@ -375,7 +377,9 @@ class Trainer:
             model.extractor.requires_grad_(False)
             trained, params = model.embedder, [{"params": list(model.embedder.parameters())}]
             if self.settings.tuned_blocks:
-                trained = _TunedStage(model.embedder, model.extractor.net, self.settings)
+                trained = _TunedStage(
+                    model.embedder, model.extractor.net, self.settings.tuned_blocks
+                )
                 params.append(
                     {"params": list(trained.blocks.parameters()), "lr_scale": cfg.backbone_lr_scale}
                 )
