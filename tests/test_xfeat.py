@@ -189,6 +189,42 @@ def test_train_gift_xf_tunes_only_the_blocks_it_names(tmp_path: Path) -> None:
         load_model("gift-xf", directory=out.parent)
 
 
+def test_train_gift_xf_tunes_a_block_beside_frozen_group_cnns(tmp_path: Path) -> None:
+    images = training_images(tmp_path, seed=35)
+    first = tmp_path / "a" / "gift-xf.pt"
+    args = ["train", str(images), "--model", "gift-xf", "--stage2-steps", "2", *TINY]
+    result = CliRunner().invoke(cli, [*args, "-o", str(first), "--run-dir", str(tmp_path / "ra")])
+    assert result.exit_code == 0, result.output
+    second = tmp_path / "b" / "gift-xf.pt"
+    tune = ["--tune-backbone-block", "block_fusion", "--freeze-embedder"]
+    start = ["--stage2-from", str(first), "--backbone-lr-scale", "0.5"]
+    run_b = ["-o", str(second), "--run-dir", str(tmp_path / "rb")]
+    result = CliRunner().invoke(cli, [*args, *tune, *start, *run_b])
+    assert result.exit_code == 0, result.output
+    before, after = torch.load(first, weights_only=True), torch.load(second, weights_only=True)
+    embedder = [k for k in before if k.startswith("embedder.")]
+    assert embedder and all(torch.equal(before[k], after[k]) for k in embedder)
+    fusion = BACKBONE_PREFIX + "net.block_fusion.2.weight"
+    assert not torch.equal(after[fusion], load_xfeat_state()[0]["block_fusion.2.weight"])
+    trained = json.loads(second.with_suffix(".train.json").read_text())
+    assert trained["stage2_from"] == str(first)
+    assert trained["stage2_sha256"] == hashlib.sha256(first.read_bytes()).hexdigest()
+
+    # going on from the tuned file: its block is taken, and it must be tuned again
+    third = ["-o", str(tmp_path / "c" / "gift-xf.pt"), "--run-dir", str(tmp_path / "rc")]
+    result = CliRunner().invoke(cli, [*args, "--stage2-from", str(second), *third])
+    assert result.exit_code == 1
+    assert f"{second}: its tuned blocks ['block_fusion'] are not tuned in this run" in result.output
+    alone = CliRunner().invoke(cli, [*args, *tune, *third])  # no file to freeze
+    assert alone.exit_code == 2
+    assert "--freeze-embedder: needs --tune-backbone-block and --stage2-from" in alone.output
+    stranger = tmp_path / "stranger.pt"
+    torch.save({"embedder.weight": torch.zeros(3)}, stranger)
+    result = CliRunner().invoke(cli, [*args, "--stage2-from", str(stranger), *third])
+    assert result.exit_code == 1
+    assert f"{stranger}: not group CNNs of gift-xf" in result.output
+
+
 def test_tuning_blocks_needs_a_pretrained_backbone(tmp_path: Path) -> None:
     images = training_images(tmp_path, seed=40)
     args = ["train", str(images), "-o", str(tmp_path / "gift-dw.pt"), "--model", "gift-dw"]

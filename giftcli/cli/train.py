@@ -58,6 +58,18 @@ from .policy import fail, logger, setup_logging, usage_error
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
     help="reuse a trained stage-1 extractor (runs/gift/stage1-extractor.pt)",
 )
+@click.option(
+    "--stage2-from",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="start stage 2 from the group CNNs (and tuned blocks) of a weights file of "
+    "this model (weights/gift-xf.pt)",
+)
+@click.option(
+    "--freeze-embedder",
+    is_flag=True,
+    help="gift-xf: stage 2 trains the tuned backbone blocks alone, the group CNNs kept "
+    "as --stage2-from has them",
+)
 @click.option("--stage1-steps", type=click.IntRange(min=0), default=1000, show_default=True)
 @click.option("--stage2-steps", type=click.IntRange(min=0), default=1000, show_default=True)
 @click.option("--batch-size", type=click.IntRange(min=1), default=2, show_default=True)
@@ -189,6 +201,8 @@ def train(
     val_dir: Path | None,
     run_dir: Path | None,
     stage1_from: Path | None,
+    stage2_from: Path | None,
+    freeze_embedder: bool,
     stage1_steps: int,
     stage2_steps: int,
     batch_size: int,
@@ -255,6 +269,7 @@ def train(
         centre_share=centre_share,
         tune_blocks=tune_blocks,
         backbone_lr_scale=backbone_lr_scale,
+        freeze_embedder=freeze_embedder,
         precision=resolve_precision(precision, resolve_device(device)),
         sample=SampleConfig(
             width=width,
@@ -272,6 +287,8 @@ def train(
         usage_error(f"--model {model}: {e}")
     if stage1_from is not None and settings.pretrained_backbone:
         usage_error(f"--model {model}: its backbone is pretrained: --stage1-from does not apply")
+    if freeze_embedder and not (tune_blocks and stage2_from):
+        usage_error("--freeze-embedder: needs --tune-backbone-block and --stage2-from")
     trainer = Trainer(
         config,
         [image_dir / n for n in names],
@@ -279,6 +296,7 @@ def train(
         resolve_device(device),
         val_dir=val_dir,
         stage1_from=stage1_from,
+        stage2_from=stage2_from,
         progress=not quiet,
     )
     result = trainer.train(output, resume=resume)

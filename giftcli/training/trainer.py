@@ -30,6 +30,8 @@ from ..model.group_sampling import GIFT_GRID
 from ..model.precision import DTYPES
 from ..model.weights import (
     ARCHITECTURES,
+    BACKBONE_PREFIX,
+    WeightsError,
     load_xfeat_state,
     register_weights,
     save_torch_atomic,
@@ -93,6 +95,9 @@ class TrainConfig:
     CNNs (:data:`giftcli.model.xfeat.DESCRIPTOR_BLOCKS`); none: the backbone stays frozen."""
     backbone_lr_scale: float = 0.1
     """The tuned blocks' learning rate, as a fraction of the group CNNs'."""
+    freeze_embedder: bool = False
+    """``gift-xf`` with ``tune_blocks``: stage 2 trains the tuned blocks alone, the group
+    CNNs kept as the run's ``stage2_from`` file has them."""
     sample: SampleConfig = field(default_factory=SampleConfig)
 
     def model_settings(self) -> ModelSettings:
@@ -169,6 +174,7 @@ class Trainer:
         device: torch.device,
         val_dir: Path | None = None,
         stage1_from: Path | None = None,
+        stage2_from: Path | None = None,
         progress: bool = True,
     ) -> None:
         if config.model not in ARCHITECTURES:
@@ -176,11 +182,16 @@ class Trainer:
         self.settings = config.model_settings()  # before the run folder: bad window settings
         if stage1_from is not None and self.settings.pretrained_backbone:
             raise ValueError("its backbone is pretrained (XFeat): it has no stage 1 to take")
+        if config.freeze_embedder and not self.settings.tuned_blocks:
+            raise ValueError("a frozen embedder leaves nothing to train: tune a backbone block")
+        if config.freeze_embedder and stage2_from is None:
+            raise ValueError("a frozen embedder must come from a trained one (stage2_from)")
         self.config = config
         self.image_paths = [Path(p) for p in image_paths]
         self.run_dir = Path(run_dir)
         self.device = device
         self.stage1_from = stage1_from
+        self.stage2_from = stage2_from
         self.progress = progress
         self.run = RunFolder(self.run_dir)
         self.val_pairs = self._load_val(val_dir) if val_dir else []
@@ -326,6 +337,29 @@ class Trainer:
         if best.exists():
             module.load_state_dict(torch.load(best, map_location="cpu", weights_only=True)["model"])
 
+    def _start_stage2_from(self, model) -> None:
+        """Take the group CNNs (and any tuned blocks' weights) of a weights file that
+        ``gift train`` wrote for this architecture; the other tuned blocks stay XFeat's."""
+        path = self.stage2_from
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:  # noqa: BLE001 - any failure here means the file is unusable
+            raise WeightsError(f"{path}: cannot load weights: {e}") from e
+        embedder = {
+            k.removeprefix("embedder."): v for k, v in state.items() if k.startswith("embedder.")
+        }
+        try:
+            model.embedder.load_state_dict(embedder, strict=True)
+        except RuntimeError as e:
+            raise WeightsError(f"{path}: not group CNNs of {self.config.model}: {e}") from e
+        net = f"{BACKBONE_PREFIX}net."
+        tuned = {k.removeprefix(net): v for k, v in state.items() if k.startswith(net)}
+        untrained = sorted({k.split(".")[0] for k in tuned} - set(self.settings.tuned_blocks))
+        if untrained:
+            raise WeightsError(f"{path}: its tuned blocks {untrained} are not tuned in this run")
+        model.extractor.net.load_state_dict(tuned, strict=False)
+        logger.info("stage 2 starts from %s", path)
+
     def train(self, output: Path, resume: bool = False) -> dict:
         """Train every stage, register the best weights at ``output``; returns provenance."""
         cfg = self.config
@@ -375,14 +409,19 @@ class Trainer:
                     self.run_dir / "stage1-extractor.pt", {"model": model.extractor.state_dict()}
                 )
             model.extractor.requires_grad_(False)
+            if self.stage2_from is not None:
+                self._start_stage2_from(model)
             trained, params = model.embedder, [{"params": list(model.embedder.parameters())}]
             if self.settings.tuned_blocks:
                 trained = _TunedStage(
                     model.embedder, model.extractor.net, self.settings.tuned_blocks
                 )
-                params.append(
-                    {"params": list(trained.blocks.parameters()), "lr_scale": cfg.backbone_lr_scale}
-                )
+                blocks = {
+                    "params": list(trained.blocks.parameters()),
+                    "lr_scale": cfg.backbone_lr_scale,
+                }
+                params = [blocks] if cfg.freeze_embedder else [*params, blocks]
+                model.embedder.requires_grad_(not cfg.freeze_embedder)
                 trained.blocks.requires_grad_(True)
                 logger.info(
                     "stage 2 also tunes XFeat's %s at %g x the learning rate",
@@ -409,6 +448,8 @@ class Trainer:
             "validation_mean_pck5": scores,
             "stage1_from": str(self.stage1_from) if self.stage1_from else None,
             "stage1_sha256": sha256_file(self.stage1_from) if self.stage1_from else None,
+            "stage2_from": str(self.stage2_from) if self.stage2_from else None,
+            "stage2_sha256": sha256_file(self.stage2_from) if self.stage2_from else None,
             "device": str(self.device),
         }
         digest = register_weights(cfg.model, model.cpu(), output, provenance)
