@@ -85,7 +85,7 @@ data/debs/%.unpacked:
 
 # The shipped weights: `make train` reruns the recipe of docs/model.md exactly (stage 1
 # with the reference's raster mining, stage 2 and vcnn with random violators; gift-xf's
-# stage 2 on XFeat's frozen network).
+# stage 2 on XFeat's frozen network, its group CNNs trained on their embedding alone).
 # Interrupted runs resume from their checkpoints in runs/.
 TRAIN = $(BIN)/gift train data/wallpapers --image-list data/train_images.txt \
 	--val-dir results/train_val --batch-size 2 --width 320 --height 240 --num-points 256 \
@@ -103,6 +103,6 @@ train: install data
 	$(TRAIN) --model gift-r --stage2-steps 800 --val-every 200 --mining random --motion wide-full \
 		--stage1-from runs/gift/stage1-extractor.pt -o weights/gift-r.pt --run-dir runs/gift-r-wide
 	$(TRAIN) --model gift-xf --stage2-steps 800 --val-every 200 --mining random --motion wide-half \
-		-o weights/gift-xf.pt --run-dir runs/gift-xf
+		--loss-on embedding -o weights/gift-xf.pt --run-dir runs/gift-xf
 	$(TRAIN) --model vcnn --stage2-steps 1600 --val-every 1100 --mining random --motion wide-half \
 		-o weights/vcnn.pt --run-dir runs/vcnn-w

@@ -225,6 +225,36 @@ def test_train_gift_xf_tunes_a_block_beside_frozen_group_cnns(tmp_path: Path) ->
     assert f"{stranger}: not group CNNs of gift-xf" in result.output
 
 
+def test_train_gift_xf_on_the_embedding_alone(tmp_path: Path) -> None:
+    images = training_images(tmp_path, seed=37)
+    args = ["train", str(images), "--model", "gift-xf", "--stage2-steps", "2", *TINY]
+
+    def run(name: str, share: str, loss_on: str) -> Path:
+        out = tmp_path / name / "gift-xf.pt"
+        options = [
+            "--centre-share",
+            share,
+            "--loss-on",
+            loss_on,
+            "--run-dir",
+            str(tmp_path / f"r{name}"),
+        ]
+        result = CliRunner().invoke(cli, [*args, *options, "-o", str(out)])
+        assert result.exit_code == 0, result.output
+        return out
+
+    a, b = run("a", "0.5", "embedding"), run("b", "0.9", "embedding")
+    c = run("c", "0.9", "descriptor")
+    wa, wb, wc = (torch.load(p, weights_only=True) for p in (a, b, c))
+    # the loss never saw the centre or the patch: the read shares leave the CNNs as they are
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert not all(torch.equal(wb[k], wc[k]) for k in wb)
+    model, _ = load_model("gift-xf", directory=b.parent)  # registered as it is read
+    assert model.settings.centre_share == 0.9
+    assert model.settings.patch == ARCHITECTURES["gift-xf"].patch
+    assert model.dim == 64 + 64 + 128
+
+
 def test_tuning_blocks_needs_a_pretrained_backbone(tmp_path: Path) -> None:
     images = training_images(tmp_path, seed=40)
     args = ["train", str(images), "-o", str(tmp_path / "gift-dw.pt"), "--model", "gift-dw"]

@@ -65,6 +65,15 @@ from .policy import fail, logger, setup_logging, usage_error
     "this model (weights/gift-xf.pt)",
 )
 @click.option(
+    "--loss-on",
+    type=click.Choice(["descriptor", "embedding"]),
+    default="descriptor",
+    show_default=True,
+    help="gift models: stage 2's loss and validation see the whole descriptor as read, or "
+    "the group embedding alone (the shipped gift-xf's CNNs were trained so); the weights "
+    "are read as the architecture says either way",
+)
+@click.option(
     "--freeze-embedder",
     is_flag=True,
     help="gift-xf: stage 2 trains the tuned backbone blocks alone, the group CNNs kept "
@@ -202,6 +211,7 @@ def train(
     run_dir: Path | None,
     stage1_from: Path | None,
     stage2_from: Path | None,
+    loss_on: str,
     freeze_embedder: bool,
     stage1_steps: int,
     stage2_steps: int,
@@ -269,6 +279,7 @@ def train(
         centre_share=centre_share,
         tune_blocks=tune_blocks,
         backbone_lr_scale=backbone_lr_scale,
+        loss_on=loss_on,
         freeze_embedder=freeze_embedder,
         precision=resolve_precision(precision, resolve_device(device)),
         sample=SampleConfig(

@@ -95,6 +95,11 @@ class TrainConfig:
     CNNs (:data:`giftcli.model.xfeat.DESCRIPTOR_BLOCKS`); none: the backbone stays frozen."""
     backbone_lr_scale: float = 0.1
     """The tuned blocks' learning rate, as a fraction of the group CNNs'."""
+    loss_on: str = "descriptor"
+    """GIFT models: what stage 2's loss and validation see, the whole ``descriptor`` as it
+    is read (keypoint patches and centre included) or the group ``embedding`` alone (how
+    the shipped ``gift-xf``'s group CNNs were trained); the weights are registered with
+    the architecture's reading either way."""
     freeze_embedder: bool = False
     """``gift-xf`` with ``tune_blocks``: stage 2 trains the tuned blocks alone, the group
     CNNs kept as the run's ``stage2_from`` file has them."""
@@ -364,7 +369,10 @@ class Trainer:
         """Train every stage, register the best weights at ``output``; returns provenance."""
         cfg = self.config
         torch.manual_seed(cfg.seed)
-        model = build_model(self.settings).to(self.device)
+        trained_settings = self.settings
+        if cfg.loss_on == "embedding" and self.settings.kind == "gift":
+            trained_settings = replace(self.settings, centre_share=0.0, patch=None)
+        model = build_model(trained_settings).to(self.device)
         dtype = DTYPES[cfg.precision]
         config_text = json.dumps(cfg.to_dict(), indent=2)
         data_text = "\n".join(str(p) for p in self.image_paths) + "\n"
@@ -440,6 +448,10 @@ class Trainer:
                 resume,
             )
             self._finish_stage("stage2", trained)
+        if trained_settings is not self.settings:  # the same weights, read as the architecture is
+            read = build_model(self.settings)
+            read.load_state_dict(model.state_dict(), strict=True)
+            model = read
         model.eval()
         provenance = {
             "config": cfg.to_dict(),
