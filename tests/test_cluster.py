@@ -352,7 +352,7 @@ def test_workers_check_the_weights_they_are_sent(random_weights_dir):
 
 @pytest.mark.parametrize(
     ("name", "sent"),
-    [("gift-s", ["gift-dw"]), ("gift-xf-s", ["gift-xf", "xfeat"]), ("xfeat", ["xfeat"])],
+    [("gift-s", ["gift-dw"]), ("gift-xf-s", ["gift-xf-s", "xfeat"]), ("xfeat", ["xfeat"])],
 )
 def test_workers_get_every_file_a_descriptor_loads(random_weights_dir, name, sent):
     """A reading (``gift-s``) is sent its model's file, ``gift-xf`` XFeat's as well."""

@@ -9,12 +9,13 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from conftest import make_texture, rotate_clockwise
+from conftest import SHIPPED_WEIGHTS, make_texture, rotate_clockwise
 
+from giftcli.features.descriptors import load_descriptor
 from giftcli.model.descriptor_models import ModelSettings, build_model
 from giftcli.model.keypoint_patches import PatchReading, keypoint_patches, patch_features
 from giftcli.model.weights import ARCHITECTURES, load_model, load_xfeat_state, register_weights
-from giftcli.model.xfeat import XFeatBackbone
+from giftcli.model.xfeat import XFeatBackbone, image_descriptors
 
 READING = PatchReading(size=32, extent=8.0, share=0.5)
 XY = np.array([[80.0, 60.0], [140.0, 100.0], [110.0, 80.0], [60.0, 110.0], [170.0, 50.0]])
@@ -64,15 +65,31 @@ def test_patch_reading_settings_are_checked_and_round_trip() -> None:
     assert "patch" not in ARCHITECTURES["gift-dw"].to_dict()  # older manifests stay as they were
     with pytest.raises(ValueError, match="needs a 'gift' model"):
         replace(ARCHITECTURES["vcnn"], patch=READING)
+    upright = ARCHITECTURES["gift-xf-s"]
+    assert upright.patch.blocks and upright.image_share
+    assert ModelSettings.from_dict(upright.to_dict()) == upright
+    assert "blocks" not in settings.to_dict()["patch"] and "image_share" not in settings.to_dict()
+    own_cnn = ARCHITECTURES["gift-dw"]
+    for base, changes, message in (
+        (upright, {"patch": replace(upright.patch, blocks=("block9",))}, "unknown backbone"),
+        (own_cnn, {"patch": replace(READING, blocks=("block_fusion",))}, "patch backbone"),
+        (own_cnn, {"image_share": 0.3}, "needs a 'gift' model on a pretrained"),
+        (upright, {"image_share": 0.8}, "leave nothing to the group embedding"),
+        (upright, {"image_share": 1.0}, "image_share must be in"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            replace(base, **changes)
 
 
 @pytest.fixture(scope="module")
 def gift_xf(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """gift-xf with seeded group CNNs over XFeat's published backbone."""
+    """gift-xf and gift-xf-s with seeded group CNNs (and patch block) over XFeat's
+    published backbone."""
     torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("w") / "gift-xf.pt"
-    register_weights("gift-xf", build_model(ARCHITECTURES["gift-xf"]), path)
-    return path.parent
+    folder = tmp_path_factory.mktemp("w")
+    for name in ("gift-xf", "gift-xf-s"):
+        register_weights(name, build_model(ARCHITECTURES[name]), folder / f"{name}.pt")
+    return folder
 
 
 def test_gift_xf_puts_its_patch_features_first_with_their_share(gift_xf: Path) -> None:
@@ -103,6 +120,26 @@ def test_gift_xf_descriptors_follow_a_90_degree_turn(gift_xf: Path) -> None:
     assert np.diag(cos).min() > 0.99, np.diag(cos)
     assert others.max() < np.diag(cos).min() - 0.05, others  # measured 0.85-0.93
     upright, _ = load_model("gift-xf-s", directory=gift_xf)
-    u0 = upright.describe(image, XY, SIZES, ANGLES)[:, :64]
-    u1 = upright.describe(image, XY, SIZES, ANGLES + 90.0)[:, :64]
+    u0 = upright.describe(image, XY, SIZES, ANGLES)
+    u1 = upright.describe(image, XY, SIZES, ANGLES + 90.0)
     np.testing.assert_allclose(u0, u1, atol=1e-6)  # angles are not used
+
+
+def test_gift_xf_s_reads_its_patch_backbone_and_the_whole_image(gift_xf: Path) -> None:
+    """gift-xf-s: upright patches through its own patch backbone, then XFeat's feature
+    on the whole image (the ``xfeat`` descriptor), then the group part, at their shares."""
+    model, _ = load_model("gift-xf-s", directory=gift_xf)
+    settings = model.settings
+    image = make_texture(161, 225, seed=4)
+    desc = model.describe(image, XY, SIZES, ANGLES)
+    assert model.dim == 64 + 64 + model.embedder.out_dim == desc.shape[1]
+    np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
+    patches = patch_features(model.patch_extractor, image, XY, SIZES, None, settings.patch)
+    np.testing.assert_allclose(desc[:, :64], settings.patch.share**0.5 * patches, atol=1e-6)
+    published = patch_features(model.extractor, image, XY, SIZES, None, settings.patch)
+    assert (patches - published).abs().max() > 0.05  # its own (here seeded) block reads them
+    with torch.no_grad():
+        whole = image_descriptors(model.extractor.net, image, XY).numpy()
+    np.testing.assert_allclose(desc[:, 64:128], settings.image_share**0.5 * whole, atol=1e-6)
+    xfeat = load_descriptor("xfeat", "cpu", SHIPPED_WEIGHTS, "fp32").describe(image, XY)
+    np.testing.assert_allclose(whole, xfeat, atol=1e-6)

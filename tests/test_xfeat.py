@@ -28,6 +28,7 @@ from giftcli.model.descriptor_models import build_model
 from giftcli.model.weights import (
     ARCHITECTURES,
     BACKBONE_PREFIX,
+    PATCH_BACKBONE_PREFIX,
     XFEAT,
     WeightsError,
     load_model,
@@ -109,8 +110,26 @@ def test_gift_xf_ships_its_group_cnns_only(tmp_path: Path) -> None:
         torch.testing.assert_close(loaded.extractor.net.state_dict()[key], value, rtol=0, atol=0)
     for key, value in stored.items():
         torch.testing.assert_close(loaded.state_dict()[key], value, rtol=0, atol=0)
-    upright, _ = load_model("gift-xf-s", directory=path.parent)
-    assert upright.settings.window.mode == "scale"
+
+
+def test_gift_xf_s_ships_its_group_cnns_and_patch_block_only(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    path = tmp_path / "w" / "gift-xf-s.pt"
+    register_weights("gift-xf-s", build_model(ARCHITECTURES["gift-xf-s"]), path)
+    stored = torch.load(path, weights_only=True)
+    assert not any(k.startswith(BACKBONE_PREFIX) for k in stored)
+    patch_keys = {k for k in stored if k.startswith(PATCH_BACKBONE_PREFIX)}
+    assert patch_keys and all(k.startswith("patch_extractor.net.block_fusion.") for k in patch_keys)
+    loaded, _ = load_model("gift-xf-s", directory=path.parent)
+    assert loaded.settings.window.mode == "scale"
+    published, _ = load_xfeat_state()
+    patch_net = loaded.patch_extractor.net.state_dict()
+    for key, value in published.items():
+        torch.testing.assert_close(loaded.extractor.net.state_dict()[key], value, rtol=0, atol=0)
+        if not key.startswith("block_fusion."):
+            torch.testing.assert_close(patch_net[key], value, rtol=0, atol=0)
+    for key, value in stored.items():
+        torch.testing.assert_close(loaded.state_dict()[key], value, rtol=0, atol=0)
 
 
 def test_gift_xf_windows_follow_a_90_degree_turn(random_weights_dir: Path) -> None:

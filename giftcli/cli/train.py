@@ -79,6 +79,21 @@ from .policy import fail, logger, setup_logging, usage_error
     help="gift-xf: stage 2 trains the tuned backbone blocks alone, the group CNNs kept "
     "as --stage2-from has them",
 )
+@click.option(
+    "--distill-steps",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="gift-xf-s: steps of the stage after stage 2 that distils its patch backbone "
+    "toward XFeat's whole-image features (the shipped one had 3000)",
+)
+@click.option(
+    "--distill-lr",
+    type=click.FloatRange(min=0.0, min_open=True),
+    default=1e-4,
+    show_default=True,
+    help="the distillation stage's learning rate (constant)",
+)
 @click.option("--stage1-steps", type=click.IntRange(min=0), default=1000, show_default=True)
 @click.option("--stage2-steps", type=click.IntRange(min=0), default=1000, show_default=True)
 @click.option("--batch-size", type=click.IntRange(min=1), default=2, show_default=True)
@@ -213,6 +228,8 @@ def train(
     stage2_from: Path | None,
     loss_on: str,
     freeze_embedder: bool,
+    distill_steps: int,
+    distill_lr: float,
     stage1_steps: int,
     stage2_steps: int,
     batch_size: int,
@@ -281,6 +298,8 @@ def train(
         backbone_lr_scale=backbone_lr_scale,
         loss_on=loss_on,
         freeze_embedder=freeze_embedder,
+        distill_steps=distill_steps,
+        distill_lr=distill_lr,
         precision=resolve_precision(precision, resolve_device(device)),
         sample=SampleConfig(
             width=width,
@@ -300,6 +319,8 @@ def train(
         usage_error(f"--model {model}: its backbone is pretrained: --stage1-from does not apply")
     if freeze_embedder and not (tune_blocks and stage2_from):
         usage_error("--freeze-embedder: needs --tune-backbone-block and --stage2-from")
+    if distill_steps and not (settings.patch is not None and settings.patch.blocks):
+        usage_error(f"--distill-steps: --model {model} has no patch backbone to distil")
     trainer = Trainer(
         config,
         [image_dir / n for n in names],

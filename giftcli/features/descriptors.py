@@ -31,7 +31,7 @@ from ..model.weights import (
     load_model,
     load_xfeat_net,
 )
-from ..model.xfeat import XFeatNet, sample_descriptors, xfeat_input
+from ..model.xfeat import XFeatNet, image_descriptors
 from ..runtime.devices import resolve_device
 from ..types import Keypoints
 from .presets import DEFAULT_SETTINGS
@@ -141,10 +141,7 @@ class XFeatDescriptor:
         keypoints = as_keypoints(keypoints)
         if len(keypoints) == 0:
             return np.zeros((0, self.dim), np.float32)
-        resized, rx, ry = xfeat_input(image, self.device)
-        fmap = self.net.descriptor_map(self.net.normalize_input(resized))
-        xy = torch.from_numpy(keypoints.xy / np.float32([rx, ry])).to(self.device)
-        return sample_descriptors(fmap, xy).cpu().numpy().astype(np.float32)
+        return image_descriptors(self.net, image, keypoints.xy).cpu().numpy().astype(np.float32)
 
 
 AnyDescriptor = LearnedDescriptor | XFeatDescriptor | SIFTDescriptor

@@ -14,7 +14,7 @@ from .group_sampling import GroupGrid
 from .group_windows import GroupWindow, select_windows, usable_depth, window_starts
 from .keypoint_patches import PatchReading, patch_features
 from .networks import BilinearGroupEmbedder, VanillaCNN, l2_normalize, normalize_image
-from .xfeat import DESCRIPTOR_BLOCKS, XFeatBackbone
+from .xfeat import DESCRIPTOR_BLOCKS, XFeatBackbone, image_descriptors
 
 BACKBONES = ("cnn", "xfeat")
 """The networks a GIFT model can run on its warps (:attr:`ModelSettings.backbone`)."""
@@ -38,8 +38,11 @@ class ModelSettings:
     own feature at each keypoint's group element beside the embedding
     (:class:`giftcli.model.networks.BilinearGroupEmbedder`; 0: the embedding alone).
     ``patch`` puts the backbone's feature on a patch cut to each keypoint's frame in
-    front of all that, with the cosine share it names
-    (giftcli/model/keypoint_patches.py; a reading: it has no weights and is not trained).
+    front of all that, with the cosine share it names (giftcli/model/keypoint_patches.py;
+    read by the backbone, or by a copy of it whose ``patch.blocks`` were trained for
+    patches). ``image_share`` puts, after the patch, the pretrained backbone's own
+    feature on the whole upright image at its native resolution (what the ``xfeat``
+    descriptor is) at that share; the group embedding has what the two leave.
     ``tuned_blocks`` names blocks of a pretrained backbone that were trained here beside
     the group CNNs (:data:`giftcli.model.xfeat.DESCRIPTOR_BLOCKS`): the model's weights
     file carries them, and they replace the published ones.
@@ -56,6 +59,7 @@ class ModelSettings:
     centre_share: float = 0.0
     patch: PatchReading | None = None
     tuned_blocks: tuple[str, ...] = ()
+    image_share: float = 0.0
 
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
@@ -64,11 +68,21 @@ class ModelSettings:
             raise ValueError(f"centre_share must be in [0, 1), got {self.centre_share}")
         if self.patch is not None and self.kind != "gift":
             raise ValueError(f"a patch reading needs a 'gift' model, not {self.kind!r}")
-        if self.tuned_blocks and not (self.kind == "gift" and self.pretrained_backbone):
+        patch_blocks = self.patch.blocks if self.patch else ()
+        on_pretrained = self.kind == "gift" and self.pretrained_backbone
+        if self.tuned_blocks and not on_pretrained:
             raise ValueError("tuned backbone blocks need a 'gift' model on a pretrained backbone")
-        unknown = sorted(set(self.tuned_blocks) - set(DESCRIPTOR_BLOCKS))
+        if patch_blocks and not on_pretrained:
+            raise ValueError("a patch backbone's blocks need a 'gift' model on a pretrained one")
+        unknown = sorted(set(self.tuned_blocks + patch_blocks) - set(DESCRIPTOR_BLOCKS))
         if unknown:
             raise ValueError(f"unknown backbone blocks {unknown}; choose from {DESCRIPTOR_BLOCKS}")
+        if not 0.0 <= self.image_share < 1.0:
+            raise ValueError(f"image_share must be in [0, 1), got {self.image_share}")
+        if self.image_share and not on_pretrained:
+            raise ValueError("an image share needs a 'gift' model on a pretrained backbone")
+        if (self.patch.share if self.patch else 0.0) + self.image_share >= 1.0:
+            raise ValueError("the patch and image shares leave nothing to the group embedding")
 
     @property
     def pretrained_backbone(self) -> bool:
@@ -92,6 +106,8 @@ class ModelSettings:
             d["backbone"] = self.backbone
         if self.tuned_blocks:
             d["tuned_blocks"] = list(self.tuned_blocks)
+        if self.image_share:
+            d["image_share"] = self.image_share
         return d
 
     @classmethod
@@ -111,12 +127,14 @@ class ModelSettings:
             centre_share=float(d.get("centre_share", 0.0)),
             patch=PatchReading.from_dict(d.get("patch")),
             tuned_blocks=tuple(str(b) for b in d.get("tuned_blocks", ())),
+            image_share=float(d.get("image_share", 0.0)),
         )
 
 
 class GIFTModel(nn.Module):
     """Vanilla CNN over the group warps, then the bilinear group embedder (after the
-    backbone's features on keypoint patches, with a :class:`PatchReading`)."""
+    backbone's features on keypoint patches, with a :class:`PatchReading`, and on the
+    whole image, with an ``image_share``)."""
 
     def __init__(self, settings: ModelSettings) -> None:
         super().__init__()
@@ -134,8 +152,13 @@ class GIFTModel(nn.Module):
             settings.grid.cyclic,
             settings.centre_share,
         )
+        self.patch_extractor = (
+            XFeatBackbone() if settings.patch is not None and settings.patch.blocks else None
+        )
+        """The patches' own copy of the backbone (``patch.blocks`` trained for patches)."""
         patch_dim = self.extractor.out_channels if settings.patch else 0
-        self.dim = patch_dim + self.embedder.out_dim
+        image_dim = self.extractor.out_channels if settings.image_share else 0
+        self.dim = patch_dim + image_dim + self.embedder.out_dim
 
     def window_features(
         self,
@@ -196,7 +219,8 @@ class GIFTModel(nn.Module):
         chunks = map_jobs(lambda c: self.embedder(c.to(dtype)), gfeats.split(chunk), device)
         out = torch.cat(chunks) if chunks else gfeats.new_zeros(0, self.embedder.out_dim)
         patches = self.patch_part(image, keypoints, sizes, angles)
-        return self.join(patches, out).cpu().numpy().astype(np.float32)
+        whole = self.image_part(image, keypoints)
+        return self.join(patches, whole, out).cpu().numpy().astype(np.float32)
 
     def patch_part(
         self,
@@ -219,16 +243,38 @@ class GIFTModel(nn.Module):
         diameters = np.full(len(keypoints), window.reference_size, np.float32)
         if sizes is not None:
             diameters = np.where(sizes > 0, sizes, diameters)
-        turned = angles if window.follows_orientation(self.grid) else None
-        return patch_features(self.extractor, image, keypoints, diameters, turned, reading, grad)
+        turned = angles if self.patches_turn else None
+        backbone = self.patch_extractor or self.extractor
+        return patch_features(backbone, image, keypoints, diameters, turned, reading, grad)
 
-    def join(self, patches: torch.Tensor, embedded: torch.Tensor) -> torch.Tensor:
-        """The descriptor: :meth:`patch_part` features before the embedder's output, at
-        the patch reading's cosine share."""
-        if patches.shape[1] == 0:
+    @property
+    def patches_turn(self) -> bool:
+        """Whether the keypoint patches turn with the detected angles (iff the rotation
+        window follows them)."""
+        return self.settings.window.follows_orientation(self.grid)
+
+    def image_part(self, image: np.ndarray, keypoints: np.ndarray) -> torch.Tensor:
+        """(N, C) features of the warps' backbone on the whole image at the keypoints
+        (:func:`giftcli.model.xfeat.image_descriptors`); (N, 0) without an image share."""
+        device = next(self.parameters()).device
+        if not self.settings.image_share:
+            return torch.zeros(len(keypoints), 0, device=device)
+        if len(keypoints) == 0:
+            return torch.zeros(0, self.extractor.out_channels, device=device)
+        return image_descriptors(self.extractor.net, image, keypoints)
+
+    def join(
+        self, patches: torch.Tensor, whole: torch.Tensor, embedded: torch.Tensor
+    ) -> torch.Tensor:
+        """The descriptor: :meth:`patch_part` and :meth:`image_part` features before the
+        embedder's output, at their cosine shares (the embedding has the rest)."""
+        patch_share = self.settings.patch.share if patches.shape[1] else 0.0
+        image_share = self.settings.image_share
+        if not patch_share and not image_share:
             return embedded
-        share = self.settings.patch.share
-        return torch.cat([share**0.5 * patches, (1.0 - share) ** 0.5 * embedded], dim=1)
+        rest = 1.0 - patch_share - image_share
+        parts = [patch_share**0.5 * patches, image_share**0.5 * whole, rest**0.5 * embedded]
+        return torch.cat(parts, dim=1)
 
 
 class VCNNModel(nn.Module):

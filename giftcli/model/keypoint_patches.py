@@ -5,8 +5,8 @@ whole image's context: under a zoom into a crop, the context a keypoint's featur
 changes although the keypoint does not. A :class:`PatchReading` bounds that context: each
 keypoint gets a ``size`` x ``size`` patch covering ``extent`` times its detected diameter,
 turned to its detected orientation (or upright), cut from a Gaussian pyramid level no finer
-than the patch's sampling (so nothing aliases); the backbone runs on the patches and its
-feature at each patch's centre is the keypoint's.
+than the patch's sampling (so nothing aliases); the backbone (or a copy of it trained for
+patches) runs on the patches and its feature at each patch's centre is the keypoint's.
 """
 
 from __future__ import annotations
@@ -33,11 +33,17 @@ threads, :mod:`giftcli.runtime.thread_jobs`)."""
 
 @dataclass(frozen=True)
 class PatchReading:
-    """How a model reads its backbone on keypoint patches, and the cosine share it gets."""
+    """How a model reads its backbone on keypoint patches, and the cosine share it gets.
+
+    ``blocks`` names blocks of a copy of the backbone that reads the patches alone,
+    trained here to give on a patch what the published backbone gives on the whole image
+    (giftcli/training/distillation.py); none: the patches read the model's backbone.
+    """
 
     size: int = 64
     extent: float = 8.0
     share: float = 0.5
+    blocks: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.size < PATCH_MULTIPLE or self.size % PATCH_MULTIPLE:
@@ -48,13 +54,17 @@ class PatchReading:
             raise ValueError(f"patch share must be in (0, 1), got {self.share}")
 
     def to_dict(self) -> dict:
-        return {"size": self.size, "extent": self.extent, "share": self.share}
+        d = {"size": self.size, "extent": self.extent, "share": self.share}
+        if self.blocks:  # manifests from before the setting stay as they were
+            d["blocks"] = list(self.blocks)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict | None) -> PatchReading | None:
         if not d:
             return None
-        return cls(int(d["size"]), float(d["extent"]), float(d["share"]))
+        blocks = tuple(str(b) for b in d.get("blocks", ()))
+        return cls(int(d["size"]), float(d["extent"]), float(d["share"]), blocks)
 
 
 def gray_pyramid(image: np.ndarray, smallest: int) -> list[np.ndarray]:

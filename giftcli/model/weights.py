@@ -57,20 +57,31 @@ ARCHITECTURES: dict[str, ModelSettings] = {
         centre_share=0.9,
         patch=PatchReading(size=64, extent=8.0, share=0.6),
     ),
+    "gift-xf-s": ModelSettings(
+        "gift",
+        (),
+        (),
+        replace(GIFT_GRID, scale_step=0.7071),
+        window=GroupWindow("scale", depth=11, reference_size=3.0, interpolate=True),
+        backbone="xfeat",
+        centre_share=0.9,
+        patch=PatchReading(size=64, extent=8.0, share=0.2, blocks=("block_fusion",)),
+        image_share=0.3,
+    ),
 }
 """The architecture of each learned descriptor name (``gift-dw``: half-octave levels,
 a window spans 2 octaves of an 11-level pyramid, 1 .. 1/32; ``gift-xf``: the same
 group on XFeat's pretrained descriptor map, read with its keypoint's group element
-(centre) and on keypoint patches, the shares chosen on the validation splits)."""
+(centre) and on keypoint patches; ``gift-xf-s``: ``gift-xf``'s group upright, its
+patches read by a backbone distilled for upright patches, and XFeat's own feature on
+the whole image beside them; the shares chosen on the validation splits)."""
 
 READINGS: dict[str, tuple[str, str]] = {
     "gift-s": ("gift-dw", "scale"),
-    "gift-xf-s": ("gift-xf", "scale"),
 }
 """Descriptor names that read another model's weights with another window mode:
 ``gift-s`` is ``gift-dw`` read upright (the scale window follows the detector, the
-rotations stay -90 .. 90 deg), for collections without large in-plane turns, and
-``gift-xf-s`` likewise ``gift-xf``."""
+rotations stay -90 .. 90 deg), for collections without large in-plane turns."""
 
 
 def stored_name(name: str) -> str:
@@ -89,6 +100,9 @@ XFEAT_HINT = (
 
 BACKBONE_PREFIX = "extractor."
 """State-dict keys of the network run on the warps (not shipped with a pretrained one)."""
+
+PATCH_BACKBONE_PREFIX = "patch_extractor."
+"""State-dict keys of a model's patch backbone (shipped: its ``patch.blocks`` alone)."""
 
 WEIGHTS_ENV = "GIFT_WEIGHTS_DIR"
 
@@ -188,21 +202,24 @@ def load_xfeat_net(
 
 
 def _tuned_prefixes(settings: ModelSettings) -> tuple[str, ...]:
-    """State-dict key prefixes of the backbone blocks a model trained (``tuned_blocks``)."""
-    return tuple(f"{BACKBONE_PREFIX}net.{block}." for block in settings.tuned_blocks)
+    """State-dict key prefixes of the backbone blocks a model trained (``tuned_blocks``,
+    ``patch.blocks``)."""
+    patch_blocks = settings.patch.blocks if settings.patch else ()
+    return tuple(f"{BACKBONE_PREFIX}net.{block}." for block in settings.tuned_blocks) + tuple(
+        f"{PATCH_BACKBONE_PREFIX}net.{block}." for block in patch_blocks
+    )
 
 
 def trained_state(model: GIFTModel | VCNNModel) -> dict[str, torch.Tensor]:
-    """The weights a model ships: all of them, less a pretrained backbone's (but for its
-    blocks trained here, ``tuned_blocks``)."""
+    """The weights a model ships: all of them, less a pretrained backbone's and its
+    patch backbone's (but for their blocks trained here)."""
     state = model.state_dict()
     settings = model.settings
     if settings.kind == "gift" and settings.pretrained_backbone:
         tuned = _tuned_prefixes(settings)
+        backbones = (BACKBONE_PREFIX, PATCH_BACKBONE_PREFIX)
         state = {
-            k: v
-            for k, v in state.items()
-            if not k.startswith(BACKBONE_PREFIX) or k.startswith(tuned)
+            k: v for k, v in state.items() if not k.startswith(backbones) or k.startswith(tuned)
         }
     return state
 
@@ -246,8 +263,9 @@ def load_model(
     model = build_model(settings)
     state = _read_state(path, name)
     if settings.kind == "gift" and settings.pretrained_backbone:
-        backbone, _ = load_xfeat_state(backbone_dir(directory))
-        backbone = {BACKBONE_PREFIX + "net." + k: v for k, v in backbone.items()}
+        published, _ = load_xfeat_state(backbone_dir(directory))
+        prefixes = [BACKBONE_PREFIX] + ([PATCH_BACKBONE_PREFIX] if model.patch_extractor else [])
+        backbone = {p + "net." + k: v for p in prefixes for k, v in published.items()}
         tuned = _tuned_prefixes(settings)
         missing = sorted(k for k in backbone if k.startswith(tuned) and k not in state)
         if missing:

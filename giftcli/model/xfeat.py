@@ -242,6 +242,17 @@ def sample_descriptors(fmap: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
     return l2_normalize(out[0, :, 0].t())
 
 
+def image_descriptors(net: XFeatNet, image: np.ndarray, xy: np.ndarray) -> torch.Tensor:
+    """XFeat's published descriptors of an (H, W, 3) uint8 RGB image at (N, 2) pixel
+    positions: its map of the whole image at XFeat's input size (:func:`xfeat_input`),
+    read by :func:`sample_descriptors`; (N, 64) unit rows on ``net``'s device."""
+    device = next(net.parameters()).device
+    resized, rx, ry = xfeat_input(image, device)
+    fmap = net.descriptor_map(net.normalize_input(resized))
+    points = torch.from_numpy(np.asarray(xy, np.float32) / np.float32([rx, ry])).to(device)
+    return sample_descriptors(fmap, points)
+
+
 class XFeatBackbone(nn.Module):
     """XFeat's descriptor map in GIFT's vanilla-CNN slot (frozen, pretrained).
 

@@ -104,7 +104,8 @@ def stage2_terms(
     device,
     dtype,
 ):
-    """Descriptor triplet terms on whole descriptors (keypoint patches included);
+    """Descriptor triplet terms on whole descriptors (keypoint patches and the image part
+    included);
     ``detector`` windows are placed by simulated detections. Tuned backbone blocks
     (``tuned_blocks``) get gradients through the group features and the patches."""
     n = len(sample.points0)
@@ -121,15 +122,17 @@ def stage2_terms(
     g0, g1 = g0.to(dtype), g1.to(dtype)
     p0 = model.patch_part(sample.image0, sample.points0, sizes0, angles0, grad)
     p1 = model.patch_part(sample.image1, points1, sizes1, angles1, grad)
+    w0 = model.image_part(sample.image0, sample.points0)
+    w1 = model.image_part(sample.image1, points1)
     with torch.no_grad():
-        cand = model.join(p1[n:], model.embedder(g1[n:]))
-    e0 = model.join(p0, model.embedder(g0))
-    e1 = model.join(p1[:n], model.embedder(g1[:n]))
+        cand = model.join(p1[n:], w1[n:], model.embedder(g1[n:]))
+    e0 = model.join(p0, w0, model.embedder(g0))
+    e1 = model.join(p1[:n], w1[:n], model.embedder(g1[:n]))
     return descriptor_terms(
         e0,
         e1,
         cand,
-        lambda sel: model.join(p1[n:][sel], model.embedder(g1[n:][sel])),
+        lambda sel: model.join(p1[n:][sel], w1[n:][sel], model.embedder(g1[n:][sel])),
         sample,
         radius,
         mining,

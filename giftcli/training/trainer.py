@@ -8,6 +8,8 @@ triplet loss on the 128-d descriptors. ``gift-r`` reuses the stage-1 extractor o
 CNN with the descriptor loss for the same total number of steps. ``gift-xf`` has no
 stage 1: its backbone is XFeat's pretrained network, frozen, and stage 2 trains its
 group CNNs (with ``tune_blocks``, beside some of its blocks at a lower learning rate).
+A model with a patch backbone of its own (``gift-xf-s``) then has a distillation stage
+that trains it (giftcli/training/distillation.py).
 
 Every run is seeded (sample k of a stage draws from ``rng([seed, stage, k])``), so a
 resumed run continues exactly; checkpoints keep model, optimiser, step and the best
@@ -31,6 +33,7 @@ from ..model.precision import DTYPES
 from ..model.weights import (
     ARCHITECTURES,
     BACKBONE_PREFIX,
+    PATCH_BACKBONE_PREFIX,
     WeightsError,
     load_xfeat_state,
     register_weights,
@@ -39,6 +42,7 @@ from ..model.weights import (
 )
 from ..runtime.atomic import atomic_write_text
 from ..runtime.progress import progress_bar
+from .distillation import MIN_KEYPOINTS, distillation_images, distillation_loss
 from .loss_terms import stage1_terms, stage2_terms, vcnn_terms
 from .run_folder import RunFolder
 from .samples import ImagePool, SampleConfig, make_sample
@@ -50,7 +54,14 @@ from .triplet_loss import (
 
 logger = logging.getLogger("giftcli")
 
-STAGE_IDS = {"stage1": 1, "stage2": 2, "vcnn": 3}
+STAGE_IDS = {"stage1": 1, "stage2": 2, "vcnn": 3, "distill": 4}
+
+
+def _load_published_patch_backbone(model) -> None:
+    """A model's patch backbone (if it has one) starts as the published XFeat."""
+    if getattr(model, "patch_extractor", None) is not None:
+        state, _ = load_xfeat_state()
+        model.patch_extractor.net.load_state_dict(state, strict=True)
 
 
 @dataclass
@@ -103,6 +114,12 @@ class TrainConfig:
     freeze_embedder: bool = False
     """``gift-xf`` with ``tune_blocks``: stage 2 trains the tuned blocks alone, the group
     CNNs kept as the run's ``stage2_from`` file has them."""
+    distill_steps: int = 0
+    """Models with a patch backbone (``patch.blocks``): steps of the distillation stage
+    after stage 2 (giftcli/training/distillation.py); 0: the patch backbone stays the
+    published one (or the ``stage2_from`` file's)."""
+    distill_lr: float = 1e-4
+    """The distillation stage's learning rate (constant, Adam)."""
     sample: SampleConfig = field(default_factory=SampleConfig)
 
     def model_settings(self) -> ModelSettings:
@@ -140,15 +157,19 @@ class TrainConfig:
 
 
 class _TunedStage(torch.nn.Module):
-    """What stage 2 trains when it tunes backbone blocks: the embedder and those blocks
-    (checkpointed together). The blocks stay in eval mode: their BatchNorm keeps XFeat's
-    running statistics."""
+    """What a stage trains when it tunes backbone blocks: those blocks, and in stage 2 the
+    embedder (checkpointed together). The blocks stay in eval mode: their BatchNorm keeps
+    XFeat's running statistics."""
 
     def __init__(
-        self, embedder: torch.nn.Module, net: torch.nn.Module, blocks: tuple[str, ...]
+        self,
+        net: torch.nn.Module,
+        blocks: tuple[str, ...],
+        embedder: torch.nn.Module | None = None,
     ) -> None:
         super().__init__()
-        self.embedder = embedder
+        if embedder is not None:
+            self.embedder = embedder
         self.blocks = torch.nn.ModuleDict({b: getattr(net, b) for b in blocks})
 
     def train(self, mode: bool = True) -> _TunedStage:
@@ -191,6 +212,9 @@ class Trainer:
             raise ValueError("a frozen embedder leaves nothing to train: tune a backbone block")
         if config.freeze_embedder and stage2_from is None:
             raise ValueError("a frozen embedder must come from a trained one (stage2_from)")
+        patch = self.settings.patch
+        if config.distill_steps and not (patch is not None and patch.blocks):
+            raise ValueError("distillation trains a patch backbone, and this model has none")
         self.config = config
         self.image_paths = [Path(p) for p in image_paths]
         self.run_dir = Path(run_dir)
@@ -237,17 +261,71 @@ class Trainer:
         return float(np.mean(list(splits.values()))) if splits else None
 
     # ----------------------------------------------------------------- loop
+    def _triplet_steps(self, stage: str, terms_fn):
+        """A triplet stage's ``step_loss``: a batch of synthetic pairs, ``terms_fn``'s
+        terms of each, the triplet loss over all of them."""
+        cfg = self.config
+        stage_id = STAGE_IDS[stage]
+
+        def step_loss(step: int, steps: int) -> tuple[torch.Tensor, int, float]:
+            if self.pool is None:
+                self.pool = ImagePool(self.image_paths, cfg.pool_max_side)
+            radius = exclusion_radius(step, steps)
+            pos, neg, act = [], [], []
+            for b in range(cfg.batch_size):
+                rng = np.random.default_rng([cfg.seed, stage_id, step, b])
+                sample = None
+                while sample is None:
+                    index = int(rng.integers(len(self.pool)))
+                    sample = make_sample(self.pool, index, cfg.sample, rng, GIFT_GRID)
+                mining_rng = torch.Generator().manual_seed(int(rng.integers(2**62)))
+                side_rng = np.random.default_rng([cfg.seed, stage_id, step, b, 1])
+                mining = (cfg.margin, cfg.mining, mining_rng)
+                p, n, a = terms_fn(sample, radius, mining, side_rng)
+                pos.append(p)
+                neg.append(n)
+                act.append(a)
+            loss, nonzero = triplet_loss(torch.cat(pos), torch.cat(neg), torch.cat(act), cfg.margin)
+            return loss, nonzero, radius
+
+        return step_loss
+
+    def _distillation_steps(self, model):
+        """The distillation stage's ``step_loss`` (giftcli/training/distillation.py); its
+        images are prepared on the first step."""
+        cfg = self.config
+        items: list = []
+
+        def step_loss(step: int, steps: int) -> tuple[torch.Tensor, int, None]:
+            if not items:
+                items.extend(distillation_images(model, self.image_paths))
+                if not items:
+                    raise ValueError(
+                        f"no training image has {MIN_KEYPOINTS}+ DoG keypoints to distil on"
+                    )
+            rng = np.random.default_rng([cfg.seed, STAGE_IDS["distill"], step])
+            item = items[int(rng.integers(len(items)))]
+            loss, seen = distillation_loss(model, item, step, rng)
+            return loss, seen, None
+
+        return step_loss
+
     def _run_stage(
         self,
         stage: str,
         module: torch.nn.Module,
         params,
         steps: int,
-        terms_fn,
+        step_loss,
         val_fn,
         resume: bool,
+        lr_at=None,
     ) -> float | None:
+        """Train ``module`` for ``steps``: ``step_loss(step, steps)`` gives the loss, the
+        count of active terms and the exclusion radius (None where there is none);
+        ``lr_at(step, steps)`` the learning rate (default: the reference schedule)."""
         cfg = self.config
+        lr_at = lr_at or (lambda step, total: learning_rate(step, total, cfg.lr_max, cfg.lr_min))
         optim = torch.optim.Adam(params, lr=cfg.lr_max)
         start, best = 0, None
         ckpt = self.run.checkpoint(stage)
@@ -261,34 +339,14 @@ class Trainer:
             logger.info("%s: resuming at step %d", stage, start)
         if start >= steps:
             return best
-        if self.pool is None:
-            self.pool = ImagePool(self.image_paths, cfg.pool_max_side)
-        stage_id = STAGE_IDS[stage]
         t_last = time.time()
         with progress_bar(range(start, steps), stage, self.progress) as bar:
             for step in bar:
-                lr = learning_rate(step, steps, cfg.lr_max, cfg.lr_min)
-                radius = exclusion_radius(step, steps)
+                lr = lr_at(step, steps)
                 for group in optim.param_groups:
                     group["lr"] = lr * group.get("lr_scale", 1.0)
                 module.train()
-                pos, neg, act = [], [], []
-                for b in range(cfg.batch_size):
-                    rng = np.random.default_rng([cfg.seed, stage_id, step, b])
-                    sample = None
-                    while sample is None:
-                        index = int(rng.integers(len(self.pool)))
-                        sample = make_sample(self.pool, index, cfg.sample, rng, GIFT_GRID)
-                    mining_rng = torch.Generator().manual_seed(int(rng.integers(2**62)))
-                    side_rng = np.random.default_rng([cfg.seed, stage_id, step, b, 1])
-                    mining = (cfg.margin, cfg.mining, mining_rng)
-                    p, n, a = terms_fn(sample, radius, mining, side_rng)
-                    pos.append(p)
-                    neg.append(n)
-                    act.append(a)
-                loss, nonzero = triplet_loss(
-                    torch.cat(pos), torch.cat(neg), torch.cat(act), cfg.margin
-                )
+                loss, nonzero, radius = step_loss(step, steps)
                 optim.zero_grad(set_to_none=True)
                 loss.backward()
                 optim.step()
@@ -318,7 +376,7 @@ class Trainer:
                         "loss": f"{loss.item():.5f}",
                         "active": nonzero,
                         "lr": f"{lr:.6g}",
-                        "radius": f"{radius:.3f}",
+                        "radius": "" if radius is None else f"{radius:.3f}",
                         "seconds": f"{now - t_last:.3f}",
                         "val_pck5": "" if val is None else f"{val:.5f}",
                     }
@@ -365,13 +423,43 @@ class Trainer:
         model.extractor.net.load_state_dict(tuned, strict=False)
         logger.info("stage 2 starts from %s", path)
 
+    def _distil(self, model, dtype: torch.dtype, resume: bool) -> float | None:
+        """The distillation stage: the patch backbone's blocks (from the ``stage2_from``
+        file's where it has them), the rest of the model frozen."""
+        cfg = self.config
+        net, blocks = model.patch_extractor.net, model.settings.patch.blocks
+        if self.stage2_from is not None:
+            state = torch.load(self.stage2_from, map_location="cpu", weights_only=True)
+            prefix = f"{PATCH_BACKBONE_PREFIX}net."
+            taken = {k.removeprefix(prefix): v for k, v in state.items() if k.startswith(prefix)}
+            if taken:
+                net.load_state_dict(taken, strict=False)
+                logger.info("distillation starts from the patch backbone of %s", self.stage2_from)
+        model.eval()
+        model.requires_grad_(False)
+        trained = _TunedStage(net, blocks)
+        trained.blocks.requires_grad_(True)
+        logger.info("distillation: the patch backbone's %s", ", ".join(blocks))
+        best = self._run_stage(
+            "distill",
+            trained,
+            trained.parameters(),
+            cfg.distill_steps,
+            self._distillation_steps(model),
+            lambda img, kp: model.describe(img, kp.xy, kp.sizes, kp.angles, dtype=dtype),
+            resume,
+            lr_at=lambda step, total: cfg.distill_lr,
+        )
+        self._finish_stage("distill", trained)
+        return best
+
     def train(self, output: Path, resume: bool = False) -> dict:
         """Train every stage, register the best weights at ``output``; returns provenance."""
         cfg = self.config
         torch.manual_seed(cfg.seed)
         trained_settings = self.settings
         if cfg.loss_on == "embedding" and self.settings.kind == "gift":
-            trained_settings = replace(self.settings, centre_share=0.0, patch=None)
+            trained_settings = replace(self.settings, centre_share=0.0, patch=None, image_share=0.0)
         model = build_model(trained_settings).to(self.device)
         dtype = DTYPES[cfg.precision]
         config_text = json.dumps(cfg.to_dict(), indent=2)
@@ -386,7 +474,9 @@ class Trainer:
                 model,
                 model.parameters(),
                 steps,
-                lambda s, r, m, _: vcnn_terms(model, s, r, m, self.device, dtype),
+                self._triplet_steps(
+                    "vcnn", lambda s, r, m, _: vcnn_terms(model, s, r, m, self.device, dtype)
+                ),
                 lambda img, kp: describe_with_cnn(model.extractor, img, kp.xy, dtype),
                 resume,
             )
@@ -395,6 +485,7 @@ class Trainer:
             if self.settings.pretrained_backbone:
                 state, digest = load_xfeat_state()
                 model.extractor.net.load_state_dict(state, strict=True)
+                _load_published_patch_backbone(model)
                 logger.info("stage 1: none, the pretrained XFeat backbone (sha256 %s)", digest)
             elif self.stage1_from is not None:
                 state = torch.load(self.stage1_from, map_location="cpu", weights_only=True)
@@ -406,8 +497,11 @@ class Trainer:
                     model.extractor,
                     model.extractor.parameters(),
                     cfg.stage1_steps,
-                    lambda s, r, m, _: stage1_terms(
-                        model.extractor, s, GIFT_GRID, r, m, self.device, dtype
+                    self._triplet_steps(
+                        "stage1",
+                        lambda s, r, m, _: stage1_terms(
+                            model.extractor, s, GIFT_GRID, r, m, self.device, dtype
+                        ),
                     ),
                     lambda img, kp: describe_with_cnn(model.extractor, img, kp.xy, dtype),
                     resume,
@@ -422,7 +516,7 @@ class Trainer:
             trained, params = model.embedder, [{"params": list(model.embedder.parameters())}]
             if self.settings.tuned_blocks:
                 trained = _TunedStage(
-                    model.embedder, model.extractor.net, self.settings.tuned_blocks
+                    model.extractor.net, self.settings.tuned_blocks, model.embedder
                 )
                 blocks = {
                     "params": list(trained.blocks.parameters()),
@@ -441,8 +535,11 @@ class Trainer:
                 trained,
                 params,
                 cfg.stage2_steps,
-                lambda s, r, m, side: stage2_terms(
-                    model, s, r, m, side, cfg.sample, self.device, dtype
+                self._triplet_steps(
+                    "stage2",
+                    lambda s, r, m, side: stage2_terms(
+                        model, s, r, m, side, cfg.sample, self.device, dtype
+                    ),
                 ),
                 lambda img, kp: model.describe(img, kp.xy, kp.sizes, kp.angles, dtype=dtype),
                 resume,
@@ -450,8 +547,15 @@ class Trainer:
             self._finish_stage("stage2", trained)
         if trained_settings is not self.settings:  # the same weights, read as the architecture is
             read = build_model(self.settings)
-            read.load_state_dict(model.state_dict(), strict=True)
-            model = read
+            _load_published_patch_backbone(read)
+            left = read.load_state_dict(model.state_dict(), strict=False)
+            if left.unexpected_keys or any(
+                not k.startswith(PATCH_BACKBONE_PREFIX) for k in left.missing_keys
+            ):
+                raise RuntimeError(f"the trained weights do not fit {cfg.model}: {left}")
+            model = read.to(self.device)
+        if cfg.distill_steps:
+            scores["distill"] = self._distil(model, dtype, resume)
         model.eval()
         provenance = {
             "config": cfg.to_dict(),

@@ -1,0 +1,147 @@
+"""The distillation stage: its view geometry, that it learns, and what ``gift train`` ships."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from conftest import make_texture
+
+from giftcli.cli import cli
+from giftcli.data.synthetic_views import rotation_homography, scale_homography
+from giftcli.model.descriptor_models import build_model
+from giftcli.model.weights import (
+    ARCHITECTURES,
+    BACKBONE_PREFIX,
+    PATCH_BACKBONE_PREFIX,
+    load_model,
+    load_xfeat_state,
+    register_weights,
+)
+from giftcli.training.distillation import (
+    distillation_images,
+    distillation_loss,
+    homography_angles,
+    homography_scale,
+)
+
+QUIET = ["-q", "--val-every", "1000"]
+
+
+def test_views_turn_and_scale_the_keypoints_as_their_homography_does() -> None:
+    size = (480, 360)
+    xy = np.array([[100.0, 80.0], [240.0, 180.0], [400.0, 300.0]])
+    angles = np.array([0.0, 90.0, 350.0])
+    turn = rotation_homography(30.0, size)
+    # OpenCV's keypoint angles grow clockwise on screen (y down), as the warp's turn does
+    expected = np.array([30.0, 120.0, 20.0])
+    got = homography_angles(turn, xy, angles)
+    np.testing.assert_allclose((got - expected + 180.0) % 360.0 - 180.0, 0.0, atol=1e-6)
+    np.testing.assert_allclose(homography_scale(turn, xy), 1.0, atol=1e-9)
+    zoom = scale_homography(2.5, size)
+    np.testing.assert_allclose(homography_scale(zoom, xy), 2.5, atol=1e-9)
+    np.testing.assert_allclose(homography_angles(zoom, xy, angles) % 360.0, angles, atol=1e-6)
+
+
+def published_gift_xf_s() -> torch.nn.Module:
+    model = build_model(ARCHITECTURES["gift-xf-s"])
+    published, _ = load_xfeat_state()
+    model.extractor.net.load_state_dict(published)
+    model.patch_extractor.net.load_state_dict(published)
+    return model.eval()
+
+
+def test_distillation_brings_the_patch_features_to_the_whole_image_ones(tmp_path: Path) -> None:
+    """A few steps on one image lower the loss on views the steps did not see: the
+    gradient reaches the patch backbone's block, and nothing else moves."""
+    path = tmp_path / "texture.png"
+    cv2.imwrite(str(path), make_texture(360, 480, seed=50))
+    model = published_gift_xf_s()
+    (item,) = distillation_images(model, [path])
+    assert len(item.keypoints) >= 64
+
+    def held_out_loss() -> float:
+        with torch.no_grad():
+            losses = [
+                distillation_loss(model, item, step, np.random.default_rng([99, step]))[0].item()
+                for step in range(3)
+            ]
+            return float(np.mean(losses))
+
+    before = held_out_loss()
+    blocks = model.patch_extractor.net.block_fusion
+    model.requires_grad_(False)
+    blocks.requires_grad_(True)
+    optim = torch.optim.Adam(blocks.parameters(), lr=1e-3)
+    for step in range(12):
+        loss, _ = distillation_loss(model, item, step, np.random.default_rng([1, step]))
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    after = held_out_loss()
+    assert after < before - 2.0, (before, after)  # measured 11.4 -> 6.5 (AMD EPYC Zen 3)
+    published, _ = load_xfeat_state()
+    assert all(torch.equal(v, published[k]) for k, v in model.extractor.net.state_dict().items())
+
+
+def gift_xf_file(folder: Path) -> Path:
+    torch.manual_seed(3)
+    path = folder / "gift-xf.pt"
+    register_weights("gift-xf", build_model(ARCHITECTURES["gift-xf"]), path)
+    return path
+
+
+def test_train_distils_the_patch_block_alone(tmp_path: Path) -> None:
+    images = tmp_path / "images"
+    images.mkdir()
+    for i in range(2):
+        cv2.imwrite(str(images / f"img{i}.png"), make_texture(150, 200, seed=60 + i))
+    start = gift_xf_file(tmp_path / "start")
+    args = ["train", str(images), "--model", "gift-xf-s", "--stage2-from", str(start)]
+    args += ["--stage2-steps", "0", "--distill-steps", "2", *QUIET]
+
+    def run(name: str) -> Path:
+        out = tmp_path / name / "gift-xf-s.pt"
+        result = CliRunner().invoke(
+            cli, [*args, "-o", str(out), "--run-dir", str(tmp_path / f"r{name}")]
+        )
+        assert result.exit_code == 0, result.output
+        return out
+
+    out = run("a")
+    log = (tmp_path / "ra" / "log.csv").read_text().splitlines()
+    assert [row.split(",")[0] for row in log[1:]] == ["distill", "distill"]
+    stored, before = torch.load(out, weights_only=True), torch.load(start, weights_only=True)
+    embedder = [k for k in stored if k.startswith("embedder.")]
+    assert embedder and all(torch.equal(stored[k], before[k]) for k in embedder)
+    assert not any(k.startswith(BACKBONE_PREFIX) for k in stored)
+    patch = {k for k in stored if k.startswith(PATCH_BACKBONE_PREFIX)}
+    assert patch and all(k.startswith("patch_extractor.net.block_fusion.") for k in patch)
+    published, _ = load_xfeat_state()
+    model, _ = load_model("gift-xf-s", directory=out.parent)
+    net = model.patch_extractor.net.state_dict()
+    changed = [k for k, v in published.items() if not torch.equal(net[k], v)]
+    assert "block_fusion.2.weight" in changed
+    assert all(k.startswith("block_fusion.") and "running" not in k for k in changed), changed
+    trained = json.loads(out.with_suffix(".train.json").read_text())
+    assert trained["config"]["distill_steps"] == 2 and trained["stage2_from"] == str(start)
+    again = torch.load(run("b"), weights_only=True)  # seeded: the same weights again
+    assert all(torch.equal(again[k], v) for k, v in stored.items())
+
+
+@pytest.mark.parametrize("model", ["gift-xf", "gift-dw"])
+def test_distillation_needs_a_patch_backbone(tmp_path: Path, model: str) -> None:
+    images = tmp_path / "images"
+    images.mkdir()
+    cv2.imwrite(str(images / "a.png"), make_texture(120, 160, seed=1))
+    cv2.imwrite(str(images / "b.png"), make_texture(120, 160, seed=2))
+    args = ["train", str(images), "-o", str(tmp_path / "w.pt"), "--model", model]
+    result = CliRunner().invoke(cli, [*args, "--distill-steps", "5", "-q"])
+    assert result.exit_code == 2
+    assert f"--distill-steps: --model {model} has no patch backbone to distil" in result.output
+    assert not (tmp_path / "w.pt").exists()
