@@ -85,7 +85,8 @@ data/debs/%.unpacked:
 
 # The shipped weights: `make train` reruns the recipe of docs/model.md exactly (stage 1
 # with the reference's raster mining, stage 2 and vcnn with random violators; gift-xf's
-# stage 2 on XFeat's frozen network, its group CNNs trained on their embedding alone).
+# stage 2 on XFeat's frozen network, its group CNNs trained on their embedding alone;
+# gift-xf-s takes them and distils its patch backbone).
 # Interrupted runs resume from their checkpoints in runs/.
 TRAIN = $(BIN)/gift train data/wallpapers --image-list data/train_images.txt \
 	--val-dir results/train_val --batch-size 2 --width 320 --height 240 --num-points 256 \
@@ -104,5 +105,8 @@ train: install data
 		--stage1-from runs/gift/stage1-extractor.pt -o weights/gift-r.pt --run-dir runs/gift-r-wide
 	$(TRAIN) --model gift-xf --stage2-steps 800 --val-every 200 --mining random --motion wide-half \
 		--loss-on embedding -o weights/gift-xf.pt --run-dir runs/gift-xf
+	$(TRAIN) --model gift-xf-s --stage2-from weights/gift-xf.pt --stage2-steps 0 \
+		--distill-steps 3000 --distill-lr 1e-4 --val-every 500 \
+		-o weights/gift-xf-s.pt --run-dir runs/gift-xf-s
 	$(TRAIN) --model vcnn --stage2-steps 1600 --val-every 1100 --mining random --motion wide-half \
 		-o weights/vcnn.pt --run-dir runs/vcnn-w

@@ -8,7 +8,7 @@ the whole describe step of gift (fp32, bf16) and of gift-dw (detector windows: 1
 scales x 8 rotations; fp32, bf16), each fp32 one also with its passes in order instead of side
 by side in threads (giftcli/runtime/thread_jobs.py) and with PyTorch's InstanceNorm ops
 instead of the fused native kernel (giftcli/model/fused_norm.py), gift-xf (the same group on
-XFeat's backbone, and its upright reading gift-xf-s), XFeat alone (its descriptors at the
+XFeat's backbone, and its upright counterpart gift-xf-s), XFeat alone (its descriptors at the
 keypoints, and its own detect + describe), OpenCV SIFT, and the machine's
 float32 matmul rate. gift-xf's and gift-xf-s's time over gift-dw's is timed apart, the
 three describes in turn round by round (a single row drifts over a run on a shared
@@ -38,7 +38,6 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -222,10 +221,9 @@ def main() -> None:
     on_xfeat = build_model(ARCHITECTURES["gift-xf"])
     on_xfeat.extractor.net.load_state_dict(load_xfeat_state()[0])
     on_xfeat.eval()
-    upright_xfeat = build_model(
-        replace(on_xfeat.settings, window=replace(on_xfeat.settings.window, mode="scale"))
-    )
-    upright_xfeat.load_state_dict(on_xfeat.state_dict())
+    upright_xfeat = build_model(ARCHITECTURES["gift-xf-s"])
+    for net in (upright_xfeat.extractor.net, upright_xfeat.patch_extractor.net):
+        net.load_state_dict(load_xfeat_state()[0])
     upright_xfeat.eval()
     xfeat = XFeatDescriptor(*load_xfeat_net())
     xfeat_detector = XFeatDetector(max_keypoints=NUM_KEYPOINTS)

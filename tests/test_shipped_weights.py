@@ -17,15 +17,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from giftcli.data.synthetic_views import project_points
 from giftcli.features.descriptors import load_descriptor
 from giftcli.features.detectors import DoGDetector
 from giftcli.io.images import read_image
-from giftcli.model.weights import read_manifest, weights_dir
+from giftcli.model.weights import load_xfeat_state, read_manifest, weights_dir
 
 PAIR = Path(__file__).parent / "data" / "rot90"
-SHIPPED = ("gift", "gift-dw", "gift-r", "gift-xf", "vcnn")
+SHIPPED = ("gift", "gift-dw", "gift-r", "gift-xf", "gift-xf-s", "vcnn")
 MIN_PRECISION = {"gift-dw": 0.92, "gift-r": 0.92, "gift-xf": 0.92, "gift": 0.43, "vcnn": 0.04}
 """Each model must reach this precision and ten times the measured chance level: a few
 points under what the shipped weights measure (fp32, Intel Xeon Ice Lake: gift-dw 0.966,
@@ -78,7 +79,7 @@ def test_every_shipped_model_is_in_the_manifest() -> None:
     assert [n for n in SHIPPED if n not in manifest] == []
 
 
-@pytest.mark.parametrize("name", SHIPPED)
+@pytest.mark.parametrize("name", sorted(MIN_PRECISION))
 def test_shipped_model_matches_a_90_degree_rotation(name: str) -> None:
     precision, chance = rotation_scores(name)
     assert precision >= MIN_PRECISION[name], f"{name}: precision {precision:.3f}"
@@ -99,10 +100,24 @@ def test_gift_s_reads_the_gift_dw_weights_upright() -> None:
 
 def test_gift_xf_matches_a_2x_zoom_that_xfeat_misses() -> None:
     """``gift-xf``'s keypoint patches carry XFeat's features across a 2x zoom (measured
-    as above, fp32, AMD EPYC Zen 3: ``gift-xf-s`` 0.519, ``gift-xf`` 0.477, ``xfeat``
-    0.235; read on whole-image warps alone, ``gift-xf-s`` had 0.092)."""
+    as above, fp32, AMD EPYC Zen 3: ``gift-xf-s`` 0.537, ``gift-xf`` 0.477, ``xfeat``
+    0.235; read on whole-image warps alone, the upright reading had 0.092)."""
     xfeat = zoom_scores("xfeat")[0]
     for name in ("gift-xf-s", "gift-xf"):
         precision, chance = zoom_scores(name)
         assert precision >= 0.43 and precision >= 10 * chance, f"{name}: {precision:.3f}"
         assert precision > xfeat + 0.15, f"{name}: {precision:.3f} vs xfeat's {xfeat:.3f}"
+
+
+def test_gift_xf_s_carries_gift_xf_group_cnns_and_a_distilled_patch_block() -> None:
+    """``gift-xf-s``'s file holds ``gift-xf``'s group CNNs unchanged (its stage 2 started
+    from them and ran no steps) and a patch block that distillation moved off XFeat's
+    (its last layer by 3.4 % of its norm, the two convolutions by 12-15 %)."""
+    folder = weights_dir()
+    upright = torch.load(folder / "gift-xf-s.pt", weights_only=True)
+    rotated = torch.load(folder / "gift-xf.pt", weights_only=True)
+    assert rotated and all(torch.equal(upright[k], v) for k, v in rotated.items())
+    fusion = "block_fusion.2.weight"
+    published = load_xfeat_state()[0][fusion]
+    moved = (upright[f"patch_extractor.net.{fusion}"] - published).norm() / published.norm()
+    assert moved > 0.01, float(moved)

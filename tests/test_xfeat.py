@@ -122,6 +122,9 @@ def test_gift_xf_s_ships_its_group_cnns_and_patch_block_only(tmp_path: Path) -> 
     assert patch_keys and all(k.startswith("patch_extractor.net.block_fusion.") for k in patch_keys)
     loaded, _ = load_model("gift-xf-s", directory=path.parent)
     assert loaded.settings.window.mode == "scale"
+    licence = read_manifest(path.parent)["gift-xf-s"]["licence"]  # a modified copy of XFeat's
+    assert "patch_extractor.net.block_fusion.*" in licence and "Apache-2.0" in licence
+    assert "licence" not in read_manifest(SHIPPED_WEIGHTS)["gift-xf"]
     published, _ = load_xfeat_state()
     patch_net = loaded.patch_extractor.net.state_dict()
     for key, value in published.items():

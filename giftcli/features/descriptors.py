@@ -2,8 +2,9 @@
 
 ``gift`` and ``gift-r`` are the GIFT networks, ``gift-dw`` GIFT with its group windows
 placed by each keypoint's detected scale and orientation, ``gift-s`` the same weights
-with the scale window alone (upright), ``gift-xf`` / ``gift-xf-s`` the same group
-machinery on XFeat's pretrained descriptor map, ``vcnn`` the paper's vanilla-CNN
+with the scale window alone (upright), ``gift-xf`` the same group machinery on XFeat's
+pretrained descriptor map, ``gift-xf-s`` its upright counterpart (with a patch backbone
+distilled for upright patches and XFeat's own feature), ``vcnn`` the paper's vanilla-CNN
 baseline, ``xfeat`` XFeat's own descriptors (upright, read at the keypoints) and
 ``sift`` OpenCV's SIFT computed at the detector's keypoints (with their DoG scale and
 orientation). Every descriptor is float32 and L2-normalised;
@@ -50,9 +51,8 @@ DESCRIPTORS = (
     "sift",
 )
 """The descriptors by name (``--descriptor``), in table order: every learned
-architecture of :data:`giftcli.model.weights.ARCHITECTURES`, the upright readings
-(``gift-s``, ``gift-xf-s``: :data:`giftcli.model.weights.READINGS`), and the peers
-XFeat and SIFT."""
+architecture of :data:`giftcli.model.weights.ARCHITECTURES`, the upright reading
+``gift-s`` (:data:`giftcli.model.weights.READINGS`), and the peers XFeat and SIFT."""
 
 
 def as_keypoints(keypoints: Keypoints | np.ndarray) -> Keypoints:

@@ -210,6 +210,20 @@ def _tuned_prefixes(settings: ModelSettings) -> tuple[str, ...]:
     )
 
 
+def derived_licence(settings: ModelSettings) -> str | None:
+    """The licence note of a weights file that carries blocks of XFeat's published network
+    trained on here (a modified copy of Apache-2.0 weights); None for the others."""
+    if not (settings.kind == "gift" and settings.pretrained_backbone):
+        return None
+    tuned = [p.rstrip(".") + ".*" for p in _tuned_prefixes(settings)]
+    if not tuned:
+        return None
+    return (
+        f"MIT, but for the tensors {', '.join(tuned)}: XFeat's published weights (the "
+        f"{XFEAT!r} entry, Apache-2.0) modified by training here, Apache-2.0"
+    )
+
+
 def trained_state(model: GIFTModel | VCNNModel) -> dict[str, torch.Tensor]:
     """The weights a model ships: all of them, less a pretrained backbone's and its
     patch backbone's (but for their blocks trained here)."""
@@ -304,6 +318,9 @@ def register_weights(
         "settings": model.settings.to_dict(),
         "trained": provenance or {},
     }
+    licence = derived_licence(model.settings)
+    if licence:
+        manifest[name]["licence"] = licence
     manifest_text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
     atomic_write_text(path.parent / "manifest.json", manifest_text)
     return digest
