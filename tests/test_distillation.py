@@ -145,3 +145,25 @@ def test_distillation_needs_a_patch_backbone(tmp_path: Path, model: str) -> None
     assert result.exit_code == 2
     assert f"--distill-steps: --model {model} has no patch backbone to distil" in result.output
     assert not (tmp_path / "w.pt").exists()
+
+
+def test_distillation_trains_the_blocks_it_is_given(tmp_path: Path) -> None:
+    images = tmp_path / "images"
+    images.mkdir()
+    cv2.imwrite(str(images / "a.png"), make_texture(150, 200, seed=70))
+    cv2.imwrite(str(images / "b.png"), make_texture(150, 200, seed=71))
+    out = tmp_path / "w" / "gift-xf-s.pt"
+    args = ["train", str(images), "-o", str(out), "--model", "gift-xf-s", "--stage2-steps", "0"]
+    blocks = ["--distill-block", "block5", "--distill-block", "block_fusion"]
+    run = ["--distill-steps", "1", "--run-dir", str(tmp_path / "run"), *QUIET]
+    result = CliRunner().invoke(cli, [*args, *blocks, *run])
+    assert result.exit_code == 0, result.output
+    stored = torch.load(out, weights_only=True)
+    trained = {k.split(".")[2] for k in stored if k.startswith(PATCH_BACKBONE_PREFIX)}
+    assert trained == {"block5", "block_fusion"}
+    model, _ = load_model("gift-xf-s", directory=out.parent)
+    assert model.settings.patch.blocks == ("block5", "block_fusion")
+    other = ["train", str(images), "-o", str(tmp_path / "x.pt"), "--model", "gift-xf"]
+    result = CliRunner().invoke(cli, [*other, *blocks, "-q"])
+    assert result.exit_code == 2
+    assert "--model gift-xf: it has no patch backbone: --distill-block is for" in result.output

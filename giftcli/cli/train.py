@@ -94,6 +94,14 @@ from .policy import fail, logger, setup_logging, usage_error
     show_default=True,
     help="the distillation stage's learning rate (constant)",
 )
+@click.option(
+    "--distill-block",
+    "distill_blocks",
+    type=click.Choice(DESCRIPTOR_BLOCKS),
+    multiple=True,
+    help="gift-xf-s: a block of its patch backbone that distillation trains (repeatable; "
+    "the weights file then carries each) [default: the architecture's, block_fusion]",
+)
 @click.option("--stage1-steps", type=click.IntRange(min=0), default=1000, show_default=True)
 @click.option("--stage2-steps", type=click.IntRange(min=0), default=1000, show_default=True)
 @click.option("--batch-size", type=click.IntRange(min=1), default=2, show_default=True)
@@ -230,6 +238,7 @@ def train(
     freeze_embedder: bool,
     distill_steps: int,
     distill_lr: float,
+    distill_blocks: tuple[str, ...],
     stage1_steps: int,
     stage2_steps: int,
     batch_size: int,
@@ -300,6 +309,7 @@ def train(
         freeze_embedder=freeze_embedder,
         distill_steps=distill_steps,
         distill_lr=distill_lr,
+        distill_blocks=distill_blocks,
         precision=resolve_precision(precision, resolve_device(device)),
         sample=SampleConfig(
             width=width,

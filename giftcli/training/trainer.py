@@ -120,6 +120,9 @@ class TrainConfig:
     published one (or the ``stage2_from`` file's)."""
     distill_lr: float = 1e-4
     """The distillation stage's learning rate (constant, Adam)."""
+    distill_blocks: tuple[str, ...] = ()
+    """Models with a patch backbone: the blocks of it that distillation trains
+    (:data:`giftcli.model.xfeat.DESCRIPTOR_BLOCKS`); none keeps the architecture's."""
     sample: SampleConfig = field(default_factory=SampleConfig)
 
     def model_settings(self) -> ModelSettings:
@@ -131,6 +134,11 @@ class TrainConfig:
             settings = replace(settings, centre_share=self.centre_share)
         if self.tune_blocks:
             settings = replace(settings, tuned_blocks=tuple(self.tune_blocks))
+        if self.distill_blocks:
+            if settings.patch is None or not settings.patch.blocks:
+                raise ValueError("it has no patch backbone: --distill-block is for gift-xf-s")
+            patch = replace(settings.patch, blocks=tuple(self.distill_blocks))
+            settings = replace(settings, patch=patch)
         asked = {
             "mode": self.window_mode,
             "reference_size": self.window_reference_size,
