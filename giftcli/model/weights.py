@@ -36,6 +36,17 @@ from .group_windows import GroupWindow
 from .keypoint_patches import PatchReading
 from .xfeat import XFeatNet
 
+_GIFT_XF = ModelSettings(
+    "gift",
+    (),
+    (),
+    replace(GIFT_GRID, scale_step=0.7071),
+    window=GroupWindow("detector", depth=11, reference_size=3.0, interpolate=True),
+    backbone="xfeat",
+    centre_share=0.9,
+    patch=PatchReading(size=64, extent=8.0, share=0.6),
+)
+
 ARCHITECTURES: dict[str, ModelSettings] = {
     "gift": ModelSettings("gift", (16, 32, 32, 32), (1,), GIFT_GRID),
     "gift-r": ModelSettings("gift", (16, 32, 32, 32), (1,), GIFT_R_GRID),
@@ -47,25 +58,11 @@ ARCHITECTURES: dict[str, ModelSettings] = {
         replace(GIFT_GRID, scale_step=0.7071),
         window=GroupWindow("detector", depth=11, reference_size=2.0, interpolate=True),
     ),
-    "gift-xf": ModelSettings(
-        "gift",
-        (),
-        (),
-        replace(GIFT_GRID, scale_step=0.7071),
-        window=GroupWindow("detector", depth=11, reference_size=3.0, interpolate=True),
-        backbone="xfeat",
-        centre_share=0.9,
-        patch=PatchReading(size=64, extent=8.0, share=0.6),
-    ),
-    "gift-xf-s": ModelSettings(
-        "gift",
-        (),
-        (),
-        replace(GIFT_GRID, scale_step=0.7071),
-        window=GroupWindow("scale", depth=11, reference_size=3.0, interpolate=True),
-        backbone="xfeat",
-        centre_share=0.9,
-        patch=PatchReading(size=64, extent=8.0, share=0.2, blocks=("block_fusion",)),
+    "gift-xf": _GIFT_XF,
+    "gift-xf-s": replace(
+        _GIFT_XF,
+        window=replace(_GIFT_XF.window, mode="scale"),
+        patch=replace(_GIFT_XF.patch, share=0.2, blocks=("block_fusion",)),
         image_share=0.3,
     ),
 }
