@@ -23,29 +23,26 @@ from giftcli.model.weights import (
     load_xfeat_state,
     register_weights,
 )
-from giftcli.training.distillation import (
-    distillation_images,
-    distillation_loss,
-    homography_angles,
-    homography_scale,
-)
+from giftcli.training.distillation import distillation_images, distillation_loss
+from giftcli.training.homography_modes import local_scale_rotation
 
 QUIET = ["-q", "--val-every", "1000"]
 
 
 def test_views_turn_and_scale_the_keypoints_as_their_homography_does() -> None:
+    """The view's keypoint angles are the image's plus the local rotation: OpenCV's
+    keypoint angles grow clockwise on screen (y down), as the warp's turn does."""
     size = (480, 360)
     xy = np.array([[100.0, 80.0], [240.0, 180.0], [400.0, 300.0]])
     angles = np.array([0.0, 90.0, 350.0])
-    turn = rotation_homography(30.0, size)
-    # OpenCV's keypoint angles grow clockwise on screen (y down), as the warp's turn does
+    scale, turn = local_scale_rotation(rotation_homography(30.0, size), xy)
     expected = np.array([30.0, 120.0, 20.0])
-    got = homography_angles(turn, xy, angles)
+    got = (angles + turn) % 360.0
     np.testing.assert_allclose((got - expected + 180.0) % 360.0 - 180.0, 0.0, atol=1e-6)
-    np.testing.assert_allclose(homography_scale(turn, xy), 1.0, atol=1e-9)
-    zoom = scale_homography(2.5, size)
-    np.testing.assert_allclose(homography_scale(zoom, xy), 2.5, atol=1e-9)
-    np.testing.assert_allclose(homography_angles(zoom, xy, angles) % 360.0, angles, atol=1e-6)
+    np.testing.assert_allclose(scale, 1.0, atol=1e-9)
+    scale, turn = local_scale_rotation(scale_homography(2.5, size), xy)
+    np.testing.assert_allclose(scale, 2.5, atol=1e-9)
+    np.testing.assert_allclose((angles + turn) % 360.0, angles, atol=1e-6)
 
 
 def published_gift_xf_s() -> torch.nn.Module:

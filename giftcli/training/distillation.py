@@ -14,10 +14,12 @@ whole-image features at them, the targets (computed once per image); a second vi
 the ``illum``, ``view`` and ``es`` generators in turn (and ``er`` where the patches turn
 with the detected angles), a random illumination change on half of the warped views.
 The keypoints are projected into it, their diameters scaled by the homography's local
-scale and their angles turned by it, and both views' diameters (and angles) jittered
-as a detector errs (:data:`SOURCE_JITTER`, :data:`VIEW_JITTER`). The loss is InfoNCE at
-temperature :data:`TEMPERATURE`: each view's patch features against the targets of all
-the image's keypoints, the true keypoint the class.
+scale and their angles turned by its local rotation
+(:func:`giftcli.training.homography_modes.local_scale_rotation`), and both views'
+diameters (and angles) jittered as a detector errs (:data:`SOURCE_JITTER`,
+:data:`VIEW_JITTER`). The loss is InfoNCE at temperature :data:`TEMPERATURE`: each
+view's patch features against the targets of all the image's keypoints, the true
+keypoint the class.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from ..io.images import read_image
 from ..model.descriptor_models import GIFTModel
 from ..model.xfeat import image_descriptors
 from ..types import Keypoints
+from .homography_modes import local_scale_rotation
 
 logger = logging.getLogger("giftcli")
 
@@ -90,22 +93,6 @@ def distillation_images(model: GIFTModel, paths: list[Path]) -> list[Distillatio
     return out
 
 
-def homography_angles(h: np.ndarray, xy: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """OpenCV angles (deg) at ``xy`` after the homography ``h``."""
-    theta = np.radians(angles)
-    ahead = xy + 2.0 * np.stack([np.cos(theta), np.sin(theta)], 1)
-    d = project_points(h, ahead) - project_points(h, xy)
-    return np.degrees(np.arctan2(d[:, 1], d[:, 0])) % 360.0
-
-
-def homography_scale(h: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """The homography's area scale at ``xy``, as a length ratio."""
-    centre = project_points(h, xy)
-    dx = project_points(h, xy + [1.0, 0.0]) - centre
-    dy = project_points(h, xy + [0.0, 1.0]) - centre
-    return np.sqrt(np.abs(dx[:, 0] * dy[:, 1] - dx[:, 1] * dy[:, 0]))
-
-
 def distillation_loss(
     model: GIFTModel, item: DistillationImage, step: int, rng: np.random.Generator
 ) -> tuple[torch.Tensor, int]:
@@ -124,12 +111,13 @@ def distillation_loss(
         (xy1[:, 0] >= 0) & (xy1[:, 0] < width) & (xy1[:, 1] >= 0) & (xy1[:, 1] < height)
     )
     n = len(kp)
+    scale, turn = local_scale_rotation(h, xy)
     sizes0 = kp.sizes * 2.0 ** rng.normal(0.0, SOURCE_JITTER[0], n)
-    sizes1 = kp.sizes * homography_scale(h, xy) * 2.0 ** rng.normal(0.0, VIEW_JITTER[0], n)
+    sizes1 = kp.sizes * scale * 2.0 ** rng.normal(0.0, VIEW_JITTER[0], n)
     angles0 = angles1 = None
     if model.patches_turn:
         angles0 = (kp.angles + rng.normal(0.0, SOURCE_JITTER[1], n)) % 360.0
-        angles1 = (homography_angles(h, xy, kp.angles) + rng.normal(0.0, VIEW_JITTER[1], n)) % 360.0
+        angles1 = (kp.angles + turn + rng.normal(0.0, VIEW_JITTER[1], n)) % 360.0
         angles0, angles1 = angles0.astype(np.float32), angles1[inside].astype(np.float32)
     f0 = model.patch_part(item.image, kp.xy, sizes0.astype(np.float32), angles0, grad=True)
     f1 = model.patch_part(

@@ -57,11 +57,10 @@ logger = logging.getLogger("giftcli")
 STAGE_IDS = {"stage1": 1, "stage2": 2, "vcnn": 3, "distill": 4}
 
 
-def _load_published_patch_backbone(model) -> None:
+def _load_patch_backbone(model, published: dict[str, torch.Tensor]) -> None:
     """A model's patch backbone (if it has one) starts as the published XFeat."""
     if getattr(model, "patch_extractor", None) is not None:
-        state, _ = load_xfeat_state()
-        model.patch_extractor.net.load_state_dict(state, strict=True)
+        model.patch_extractor.net.load_state_dict(published, strict=True)
 
 
 @dataclass
@@ -469,6 +468,7 @@ class Trainer:
         if cfg.loss_on == "embedding" and self.settings.kind == "gift":
             trained_settings = replace(self.settings, centre_share=0.0, patch=None, image_share=0.0)
         model = build_model(trained_settings).to(self.device)
+        published = load_xfeat_state() if self.settings.pretrained_backbone else None
         dtype = DTYPES[cfg.precision]
         config_text = json.dumps(cfg.to_dict(), indent=2)
         data_text = "\n".join(str(p) for p in self.image_paths) + "\n"
@@ -490,10 +490,10 @@ class Trainer:
             )
             self._finish_stage("vcnn", model)
         else:
-            if self.settings.pretrained_backbone:
-                state, digest = load_xfeat_state()
+            if published is not None:
+                state, digest = published
                 model.extractor.net.load_state_dict(state, strict=True)
-                _load_published_patch_backbone(model)
+                _load_patch_backbone(model, state)
                 logger.info("stage 1: none, the pretrained XFeat backbone (sha256 %s)", digest)
             elif self.stage1_from is not None:
                 state = torch.load(self.stage1_from, map_location="cpu", weights_only=True)
@@ -555,7 +555,8 @@ class Trainer:
             self._finish_stage("stage2", trained)
         if trained_settings is not self.settings:  # the same weights, read as the architecture is
             read = build_model(self.settings)
-            _load_published_patch_backbone(read)
+            if published is not None:
+                _load_patch_backbone(read, published[0])
             left = read.load_state_dict(model.state_dict(), strict=False)
             if left.unexpected_keys or any(
                 not k.startswith(PATCH_BACKBONE_PREFIX) for k in left.missing_keys
