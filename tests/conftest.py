@@ -20,6 +20,7 @@ from giftcli.model.weights import (
     ARCHITECTURES,
     WEIGHTS_ENV,
     XFEAT,
+    entry_file,
     read_manifest,
     register_weights,
 )
@@ -244,7 +245,7 @@ def random_weights_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
             {"note": "seeded random weights for tests"},
         )
     entry = read_manifest(SHIPPED_WEIGHTS)[XFEAT]
-    (directory / entry["file"]).symlink_to(SHIPPED_WEIGHTS / entry["file"])
+    (directory / entry["file"]).symlink_to(entry_file(entry, SHIPPED_WEIGHTS))
     manifest = {**read_manifest(directory), XFEAT: entry}
     (directory / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True))
     return directory

@@ -115,6 +115,29 @@ def test_strecha_camera_files(tmp_path):
         read_strecha_camera(path)
 
 
+@pytest.mark.parametrize(
+    ("index", "value", "message"),
+    [
+        (25, "-2048", r"image size 3072 x -2048 is not positive"),
+        (21, "inf", r"holds a value that is not finite"),
+        (0, "nan", r"holds a value that is not finite"),
+        (0, "-2759.48", r"focal lengths -2759.48, 2764.16 are not positive"),
+    ],
+)
+def test_strecha_camera_files_with_bad_values_are_refused(tmp_path, index, value, message):
+    published = (
+        "2759.48 0 1520.69 0 2764.16 1006.81 0 0 1 0 0 0 0.450927 -0.0945642 -0.887537 "
+        "-0.892535 -0.0401974 -0.449183 0.00679989 0.994707 -0.102528 -7.28137 -7.57667 "
+        "0.204446 3072 2048"
+    )
+    values = published.split(" ")
+    values[index] = value
+    path = tmp_path / "0000.jpg.camera"
+    path.write_text(" ".join(values))
+    with pytest.raises(GroundTruthError, match=rf"0000.jpg.camera: {message}"):
+        read_strecha_camera(path)
+
+
 def test_both_ground_truth_layouts_give_the_same_poses(posed_scene, tmp_path):
     _, colmap = load_ground_truth(posed_scene)
     strecha = tmp_path / "strecha"
@@ -128,10 +151,28 @@ def test_both_ground_truth_layouts_give_the_same_poses(posed_scene, tmp_path):
         np.testing.assert_allclose(from_files[name].t, colmap[name].t, atol=1e-9)
         np.testing.assert_allclose(from_files[name].params, colmap[name].params)
 
+    # The public Strecha release: the .camera files in gt_dense_cameras/ beside images/,
+    # and a K.txt that is ignored.
+    release = tmp_path / "release"
+    shutil.copytree(posed_scene / "images", release / "images")
+    (release / "gt_dense_cameras").mkdir()
+    for f in (strecha / "images").glob("*.camera"):
+        shutil.copy(f, release / "gt_dense_cameras" / f.name)
+    (release / "K.txt").write_text("1 0 0\n0 1 0\n0 0 1\n")
+    image_dir, from_release = load_ground_truth(release)
+    assert image_dir == release / "images"
+    for name in colmap:
+        np.testing.assert_allclose(from_release[name].R, colmap[name].R, atol=1e-9)
+        np.testing.assert_allclose(from_release[name].t, colmap[name].t, atol=1e-9)
+
     shutil.copytree(posed_scene / "sparse", strecha / "sparse")
     with pytest.raises(GroundTruthError, match="keep one"):
         load_ground_truth(strecha)
     shutil.rmtree(strecha / "sparse")
+    shutil.copytree(release / "gt_dense_cameras", strecha / "gt_dense_cameras")
+    with pytest.raises(GroundTruthError, match="keep one"):
+        load_ground_truth(strecha)
+    shutil.rmtree(strecha / "gt_dense_cameras")
     for f in (strecha / "images").glob("*.camera"):
         f.unlink()
     with pytest.raises(GroundTruthError, match="no ground truth"):

@@ -35,6 +35,7 @@ from ..model.weights import (
     XFEAT,
     WeightsError,
     backbone_dir,
+    entry_file,
     read_manifest,
     stored_name,
     weights_dir,
@@ -100,7 +101,7 @@ class DescriptorPlugin(WorkerPlugin):
         files = {}
         for name, folder in needed.items():
             entry = read_manifest(folder)[name]
-            files[name] = (entry, (folder / entry["file"]).read_bytes())
+            files[name] = (entry, entry_file(entry, folder).read_bytes())
         own = files.get(own_name)
         if own is not None and hashlib.sha256(own[1]).hexdigest() != descriptor.sha256:
             path = directory / own[0]["file"]

@@ -8,8 +8,12 @@ top-left pixel at (0.5, 0.5).
 Dataset layouts read by :func:`load_ground_truth`::
 
     SEQUENCE/images/<name>            the images
-    SEQUENCE/images/<name>.camera     Strecha: one file per image, or
+    SEQUENCE/images/<name>.camera     Strecha: one file per image, beside the image,
+    SEQUENCE/gt_dense_cameras/<name>.camera   or in a folder of their own (the layout of
+                                      the public Strecha MVS release), or
     SEQUENCE/sparse/{cameras,images}.{txt,bin}  (or sparse/0/...): a COLMAP model
+
+Other files (the release's ``K.txt``) are ignored.
 """
 
 from __future__ import annotations
@@ -103,8 +107,15 @@ def read_strecha_camera(path: Path) -> PosedImage:
     K = values[:9].reshape(3, 3)
     R_c2w = values[12:21].reshape(3, 3)
     C = values[21:24]
+    if not np.isfinite(values).all():
+        raise GroundTruthError(f"{path}: holds a value that is not finite")
     if not np.allclose(R_c2w @ R_c2w.T, np.eye(3), atol=1e-4):
         raise GroundTruthError(f"{path}: the rotation block is not a rotation matrix")
+    if min(values[24], values[25]) < 1:
+        size = f"{values[24]:g} x {values[25]:g}"
+        raise GroundTruthError(f"{path}: image size {size} is not positive")
+    if min(K[0, 0], K[1, 1]) <= 0:
+        raise GroundTruthError(f"{path}: focal lengths {K[0, 0]:g}, {K[1, 1]:g} are not positive")
     return pinhole(
         path.name[: -len(".camera")],
         K,
@@ -125,10 +136,14 @@ def write_strecha_camera(path: Path, image: PosedImage) -> None:
     atomic_write_text(Path(path), "\n".join(lines) + "\n")
 
 
-def read_strecha(image_dir: Path) -> dict[str, PosedImage]:
-    """All ``*.camera`` files in ``image_dir``, by image name."""
-    cameras = [read_strecha_camera(p) for p in sorted(Path(image_dir).glob("*.camera"))]
+def read_strecha(camera_dir: Path) -> dict[str, PosedImage]:
+    """All ``*.camera`` files in ``camera_dir``, by image name."""
+    cameras = [read_strecha_camera(p) for p in sorted(Path(camera_dir).glob("*.camera"))]
     return {c.name: c for c in cameras}
+
+
+STRECHA_CAMERA_DIRS = ("images", "gt_dense_cameras")
+"""The folders of a sequence where Strecha ``.camera`` files are looked for."""
 
 
 def read_colmap_model(model_dir: Path) -> dict[str, PosedImage]:
@@ -199,21 +214,20 @@ def load_ground_truth(sequence: Path) -> tuple[Path, dict[str, PosedImage]]:
     image_dir = sequence / "images"
     if not image_dir.is_dir():
         raise GroundTruthError(f"{sequence}: no images/ folder")
+    found = [sequence / d for d in STRECHA_CAMERA_DIRS if any((sequence / d).glob("*.camera"))]
     model_dir = _colmap_model_dir(sequence)
-    if any(image_dir.glob("*.camera")):
-        if model_dir is not None:
-            raise GroundTruthError(
-                f"{sequence}: both Strecha .camera files and a COLMAP model in {model_dir}; "
-                "keep one"
-            )
-        cameras = read_strecha(image_dir)
-    elif model_dir is not None:
-        cameras = read_colmap_model(model_dir)
-    else:
+    if model_dir is not None:
+        found.append(model_dir)
+    if len(found) > 1:
         raise GroundTruthError(
-            f"{sequence}: no ground truth (looked for images/*.camera and "
-            "sparse/[0/]{cameras,images}.{txt,bin})"
+            f"{sequence}: ground truth in {' and in '.join(map(str, found))}; keep one"
         )
+    if not found:
+        raise GroundTruthError(
+            f"{sequence}: no ground truth (looked for images/*.camera, gt_dense_cameras/*.camera "
+            "and sparse/[0/]{cameras,images}.{txt,bin})"
+        )
+    cameras = read_colmap_model(model_dir) if model_dir is not None else read_strecha(found[0])
     if not cameras:
         raise GroundTruthError(f"{sequence}: the ground truth has no posed image")
     return image_dir, cameras
