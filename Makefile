@@ -43,7 +43,13 @@ format: install
 demo: install
 	$(BIN)/python benchmarks/demo.py
 
+# The real-photo benchmark needs the Strecha MVS sequences: STRECHA=PATH names their
+# Benchmarking_Camera_Calibration_2008 folder (benchmarks/strecha.py says where to get it).
+STRECHA ?=
 bench: install data
+	@if [ -n "$(STRECHA)" ]; then $(BIN)/python benchmarks/strecha.py --data "$(STRECHA)"; \
+	else $(BIN)/python benchmarks/strecha.py --help | sed -n '/Data:/,/GitHub/p'; \
+		echo "make bench: STRECHA=PATH not given; the real-photo benchmark is skipped"; fi
 	$(BIN)/python benchmarks/speed.py
 	$(BIN)/python benchmarks/train_speed.py
 	$(BIN)/python benchmarks/quality.py
