@@ -3,7 +3,8 @@ ground-truth cameras, the GIFT paper's Table 6 and more.
 
 For every descriptor (``--descriptors``), at the same extraction settings, on each sequence:
 
-- relative pose (``gift pose-eval``'s code, poselib at 1 px): the paper's Table 6 (mean and
+- relative pose (``gift pose-eval``'s code, poselib at 1 px of the image as the features
+  were extracted, e.g. 4.8 px of a 3072 px image described at 640 px): the paper's Table 6 (mean and
   median rotation error over consecutive pairs, the paper's figures beside ours), and pose
   AUC@5/10/20 over all pairs and over neighbour pairs (``|i - j| <= 2``);
 - the same with the second image of every pair rolled about its principal point by an angle
@@ -60,6 +61,7 @@ from giftcli.matching.pairs import write_pairs
 from giftcli.runtime.atomic import atomic_write_text
 from giftcli.sfm.colmap_import import import_colmap
 from giftcli.sfm.reconstruction import ReconstructionError, reconstruct
+from giftcli.sfm.relative_pose import DEFAULT_THRESHOLD_PX
 
 CHOICE = ("fountain-P11", "Herz-Jesus-P8", "Herz-Jesus-P25")
 TEST = ("entry-P10", "castle-P19", "castle-P30")
@@ -171,13 +173,17 @@ def evaluate_descriptor(
     The upright run extracts every image of ``rolled`` (the sequence and its rolled
     copies) once; the rolled run and the reconstruction reuse its features.
     """
+    image_dir, truth = load_ground_truth(sequence)
+    longest = max(max(c.width, c.height) for c in truth.values())
+    resize_max = config.extraction.resize_max
+    scale = longest / resize_max if 0 < resize_max < longest else 1.0
+    config = replace(config, threshold_px=DEFAULT_THRESHOLD_PX * scale)
     upright = evaluate_poses(rolled, work / "upright", replace(config, pairs=pairs["upright"]))
     features = work / "upright" / f"features-{config.extraction.descriptor}.h5"
     turned = evaluate_poses(
         rolled, work / "rolled", replace(config, pairs=pairs["rolled"]), features=features
     )
     figures = {"upright": pair_figures(upright.results), "rolled": pair_figures(turned.results)}
-    image_dir, truth = load_ground_truth(sequence)
     recon = work / "reconstruction"
     model = recon / "model"
     if not (model / "images.bin").is_file():
@@ -310,7 +316,8 @@ def write_report(
     size = f"{settings.resize_max} px" if settings.resize_max else "full size"
     lines = [
         f"Strecha MVS: {settings.detector} keypoints (at most {settings.max_keypoints}) on "
-        f"images at {size}, mutual NN, poselib at 1 px; a failed pair counts as 180 deg. "
+        f"images at {size}, mutual NN, poselib at {DEFAULT_THRESHOLD_PX:g} px of the images as "
+        "described; a failed pair counts as 180 deg. "
         f"Choice sequences: {choice}; test sequences: {test}.\n",
         "## Table 6: mean rotation error on consecutive pairs (deg, median in brackets)\n",
         *table6(table, sequences),
