@@ -3,8 +3,8 @@ ground-truth cameras, the GIFT paper's Table 6 and more.
 
 For every descriptor (``--descriptors``), at the same extraction settings, on each sequence:
 
-- relative pose (``gift pose-eval``'s code, poselib at 1 px of the image as the features
-  were extracted, e.g. 4.8 px of a 3072 px image described at 640 px): the paper's Table 6 (mean and
+- relative pose (``gift pose-eval``'s code, poselib at 1 px of the image as described:
+  4.8 px of a 3072 px image described at 640 px): the paper's Table 6 (mean and
   median rotation error over consecutive pairs, the paper's figures beside ours), and pose
   AUC@5/10/20 over all pairs and over neighbour pairs (``|i - j| <= 2``);
 - the same with the second image of every pair rolled about its principal point by an angle
@@ -174,10 +174,6 @@ def evaluate_descriptor(
     copies) once; the rolled run and the reconstruction reuse its features.
     """
     image_dir, truth = load_ground_truth(sequence)
-    longest = max(max(c.width, c.height) for c in truth.values())
-    resize_max = config.extraction.resize_max
-    scale = longest / resize_max if 0 < resize_max < longest else 1.0
-    config = replace(config, threshold_px=DEFAULT_THRESHOLD_PX * scale)
     upright = evaluate_poses(rolled, work / "upright", replace(config, pairs=pairs["upright"]))
     features = work / "upright" / f"features-{config.extraction.descriptor}.h5"
     turned = evaluate_poses(

@@ -209,6 +209,19 @@ def synthetic_correspondences(noise_px: float, seed: int = 0, outlier_fraction: 
     return k0, k1, camera0, camera1, ~outliers
 
 
+def test_the_threshold_is_in_pixels_of_the_images_as_described():
+    """Matches with 2 px of noise in 640 px images: at 1 px most are outliers; described at
+    160 px (4 original pixels per pixel), the same 1 px threshold is 4 px and keeps them."""
+    k0, k1, camera0, camera1, inliers = synthetic_correspondences(2.0, outlier_fraction=0.0)
+    config = PoseEvalConfig(threshold_px=1.0)
+    full = evaluate_pair("s", camera0, camera1, k0, k1, config)
+    described = evaluate_pair("s", camera0, camera1, k0, k1, config, resize_max=160)
+    at_4px = evaluate_pair("s", camera0, camera1, k0, k1, PoseEvalConfig(threshold_px=4.0))
+    assert full.num_inliers < 0.6 * len(k0) < 0.9 * len(k0) < described.num_inliers
+    assert described.num_inliers == at_4px.num_inliers
+    assert evaluate_pair("s", camera0, camera1, k0, k1, config, 640).num_inliers == full.num_inliers
+
+
 @pytest.mark.parametrize(
     ("noise_px", "max_err_R_deg", "max_err_t_deg"), [(0, 0.05, 0.2), (0.5, 0.5, 1)]
 )

@@ -51,7 +51,7 @@ from .policy import logger, setup_logging, usage_error
     type=click.FloatRange(0, min_open=True),
     default=DEFAULT_THRESHOLD_PX,
     show_default=True,
-    help="RANSAC threshold (px)",
+    help="RANSAC threshold, in px of the images as described (see --resize-max)",
 )
 @detector_option
 @click.option(

@@ -21,7 +21,7 @@ import numpy as np
 from ..features.extraction import extract
 from ..features.presets import ExtractSettings
 from ..io.hdf5 import H5FeatureSource, read_features, read_pair_matches
-from ..io.images import ImageError
+from ..io.images import ImageError, resized_size
 from ..io.match_input import check_same_features, validate_match_input
 from ..io.staged_h5 import read_attrs
 from ..matching.match_pairs import match
@@ -63,7 +63,9 @@ class PoseEvalConfig:
     Args:
         pairs: ``all``, ``consecutive`` (in name order), or a pairs file.
         estimator: one of :data:`giftcli.sfm.relative_pose.ESTIMATORS`.
-        threshold_px: the RANSAC threshold of the pose estimate.
+        threshold_px: the RANSAC threshold of the pose estimate, in pixels of the images
+            as they were described (features extracted at ``resize_max`` 640 from a
+            3072 px image: 4.8 px of the original, where the keypoints are).
         matcher: the mutual-NN settings.
         extraction: the features to make when none are given.
         weights: a weights folder for the learned descriptors (default: the shipped one).
@@ -86,6 +88,12 @@ class PoseEvalConfig:
             raise ValueError(f"unknown estimator {self.estimator!r}; choose from {ESTIMATORS}")
 
 
+def described_scale(image: PosedImage, resize_max: int) -> float:
+    """Original pixels per pixel of ``image`` as described at ``resize_max`` (>= 1)."""
+    w, h = resized_size(image.width, image.height, resize_max)
+    return max(image.width / w, image.height / h)
+
+
 def evaluate_pair(
     sequence: str,
     image0: PosedImage,
@@ -93,14 +101,18 @@ def evaluate_pair(
     keypoints0: np.ndarray,
     keypoints1: np.ndarray,
     config: PoseEvalConfig,
+    resize_max: int = 0,
 ) -> PairResult:
-    """Estimate the pose of one pair from its matched keypoints (M, 2) and score it."""
+    """Estimate the pose of one pair from its matched keypoints (M, 2), in original
+    pixels, and score it; ``resize_max``: the longer side the features were extracted at
+    (0: full size), which scales the threshold."""
+    scale = (described_scale(image0, resize_max) + described_scale(image1, resize_max)) / 2
     estimate = estimate_relative_pose(
         keypoints0,
         keypoints1,
         image0.to_pycolmap(),
         image1.to_pycolmap(),
-        config.threshold_px,
+        config.threshold_px * scale,
         config.estimator,
     )
     if not estimate.success:
@@ -134,11 +146,14 @@ def evaluate_matches(
         MatchInputError: a pair is missing from ``matches`` or has bad indices.
     """
     keypoints = {n: read_features(features, n).keypoints for n in {n for p in pairs for n in p}}
+    resize_max = int(read_attrs(features).get("resize_max", 0))
     results = []
     for n0, n1 in pairs:
         idx, _ = read_pair_matches(matches, n0, n1, (len(keypoints[n0]), len(keypoints[n1])))
         k0, k1 = keypoints[n0][idx[:, 0]], keypoints[n1][idx[:, 1]]
-        results.append(evaluate_pair(sequence, cameras[n0], cameras[n1], k0, k1, config))
+        results.append(
+            evaluate_pair(sequence, cameras[n0], cameras[n1], k0, k1, config, resize_max)
+        )
     return results
 
 
