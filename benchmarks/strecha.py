@@ -166,20 +166,39 @@ def no_model(truth: dict[str, PosedImage], why: str) -> dict:
 
 
 def evaluate_descriptor(
-    sequence: Path, rolled: Path, pairs: dict[str, Path], work: Path, config: PoseEvalConfig
+    sequence: Path,
+    rolled: Path,
+    pairs: dict[str, Path],
+    work: Path,
+    config: PoseEvalConfig,
+    with_rolled: bool = True,
 ) -> dict:
-    """Upright and rolled poses and a reconstruction of one sequence with one descriptor.
+    """Upright (and rolled) poses and a reconstruction of one sequence with one descriptor.
 
     The upright run extracts every image of ``rolled`` (the sequence and its rolled
-    copies) once; the rolled run and the reconstruction reuse its features.
+    copies) once; the rolled run and the reconstruction reuse its features. The figures
+    are kept in ``work/figures.json`` and reused by a run with the same settings.
     """
+    settings = {
+        "extraction": vars(config.extraction),
+        "estimator": config.estimator,
+        "threshold_px": config.threshold_px,
+        "rolled": str(rolled),
+    }
+    cache = work / "figures.json"
+    if cache.is_file():
+        kept = json.loads(cache.read_text())
+        if kept["settings"] == settings and ("rolled" in kept["figures"] or not with_rolled):
+            return kept["figures"]
     image_dir, truth = load_ground_truth(sequence)
     upright = evaluate_poses(rolled, work / "upright", replace(config, pairs=pairs["upright"]))
+    figures = {"upright": pair_figures(upright.results)}
     features = work / "upright" / f"features-{config.extraction.descriptor}.h5"
-    turned = evaluate_poses(
-        rolled, work / "rolled", replace(config, pairs=pairs["rolled"]), features=features
-    )
-    figures = {"upright": pair_figures(upright.results), "rolled": pair_figures(turned.results)}
+    if with_rolled:
+        turned = evaluate_poses(
+            rolled, work / "rolled", replace(config, pairs=pairs["rolled"]), features=features
+        )
+        figures["rolled"] = pair_figures(turned.results)
     recon = work / "reconstruction"
     model = recon / "model"
     if not (model / "images.bin").is_file():
@@ -196,8 +215,11 @@ def evaluate_descriptor(
         try:
             reconstruct(recon / "database.db", image_dir, model, overwrite=True)
         except ReconstructionError as e:
-            return {**figures, "reconstruction": no_model(truth, str(e))}
-    return {**figures, "reconstruction": model_figures(model, truth)}
+            figures["reconstruction"] = no_model(truth, str(e))
+    if "reconstruction" not in figures:
+        figures["reconstruction"] = model_figures(model, truth)
+    atomic_write_text(cache, json.dumps({"settings": settings, "figures": figures}) + "\n")
+    return figures
 
 
 def colmap_sift(sequence: Path, work: Path) -> dict:
@@ -263,17 +285,19 @@ def auc_table(table: dict[str, dict], sequences: list[str]) -> list[str]:
     for label, rows in table.items():
         if label == "colmap-sift":
             continue
-        up, turned = pooled(rows, "upright", sequences), pooled(rows, "rolled", sequences)
+        up = pooled(rows, "upright", sequences)
+        have_rolled = all("rolled" in rows[s] for s in sequences)
+        turned = pooled(rows, "rolled", sequences) if have_rolled else None
         split = [
             percent(pooled(rows, "upright", g)["auc_all"][:1]) if g else "-" for g in (choice, test)
         ]
         cells = [
             percent(up["auc_all"]),
             percent(up["auc_neighbours"]),
-            percent(turned["auc_all"]),
-            percent(turned["auc_neighbours"]),
+            percent(turned["auc_all"]) if turned else "-",
+            percent(turned["auc_neighbours"]) if turned else "-",
             " / ".join(split),
-            f"{up['failed']} / {turned['failed']}",
+            f"{up['failed']} / {turned['failed'] if turned else '-'}",
         ]
         out.append(f"| {label} | " + " | ".join(cells) + " |")
     return out
@@ -350,6 +374,13 @@ def write_report(
 )
 @click.option("--seed", type=int, default=0, show_default=True, help="of the roll angles")
 @click.option("--colmap/--no-colmap", default=True, show_default=True, help="COLMAP's SIFT row")
+@click.option(
+    "--rolled/--no-rolled",
+    "with_rolled",
+    default=True,
+    show_default=True,
+    help="the rolled pairs too (reused where an earlier run made them)",
+)
 @weights_option
 @device_option
 @precision_option
@@ -363,6 +394,7 @@ def main(
     max_keypoints: int,
     seed: int,
     colmap: bool,
+    with_rolled: bool,
     weights: Path | None,
     device: str,
     precision: str,
@@ -382,7 +414,7 @@ def main(
     try:
         prepared = {}
         for name, folder in folders.items():
-            rolled = results / "rolled" / name
+            rolled = results / f"rolled-seed{seed}" / name
             upright_pairs, rolled_pairs = write_rolled_sequence(folder, rolled, seed)
             prepared[name] = (rolled, {"upright": rolled / "pairs-upright.txt",
                                        "rolled": rolled / "pairs-rolled.txt"})  # fmt: skip
@@ -397,9 +429,9 @@ def main(
                 if not quiet:
                     click.echo(f"strecha: {descriptor}: {name}", err=True)
                 rolled, pairs = prepared[name]
-                work = results / descriptor / name
+                work = results / f"{descriptor}-{resize_max}px-{max_keypoints}" / name
                 table.setdefault(descriptor, {})[name] = evaluate_descriptor(
-                    folder, rolled, pairs, work, config
+                    folder, rolled, pairs, work, config, with_rolled
                 )
         if colmap:
             for name, folder in folders.items():
