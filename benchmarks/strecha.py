@@ -52,7 +52,7 @@ from giftcli.evaluation.ground_truth import (
 from giftcli.evaluation.model_alignment import camera_errors
 from giftcli.evaluation.pose_eval import PoseEvalConfig, evaluate_poses
 from giftcli.evaluation.pose_metrics import PairResult, pose_auc
-from giftcli.evaluation.rolled_views import ROLLED_SUFFIX, write_rolled_sequence
+from giftcli.evaluation.rolled_views import rolled_name, write_rolled_sequence
 from giftcli.features.presets import DEFAULT_SETTINGS, ExtractSettings
 from giftcli.io.hdf5 import H5FeatureSink, read_features
 from giftcli.io.images import ImageError
@@ -98,19 +98,14 @@ def sequence_folders(data: Path, names: list[str]) -> dict[str, Path]:
     return {n: data / n for n in names}
 
 
-def index_gap(result: PairResult) -> int:
-    """How far apart a pair's two images are in the sequence (``0003.jpg``: 3)."""
-
-    def index(name: str) -> int:
-        return int(Path(name).stem.removesuffix(ROLLED_SUFFIX))
-
-    return abs(index(result.name1) - index(result.name0))
-
-
-def pair_figures(results: list[PairResult]) -> dict:
-    """Per pair: the index gap, the rotation error and the pose error (deg); failures."""
+def pair_figures(results: list[PairResult], names: list[str]) -> dict:
+    """Per pair: how far apart its images are in the sequence (``names``, in order; a
+    rolled copy stands where its image does), its rotation and pose errors (deg);
+    failures."""
+    position = {n: i for i, n in enumerate(names)}
+    position.update({rolled_name(n): i for i, n in enumerate(names)})
     return {
-        "gap": [index_gap(r) for r in results],
+        "gap": [abs(position[r.name1] - position[r.name0]) for r in results],
         "err_R": [r.err_R_deg for r in results],
         "pose_error": [r.pose_error_deg for r in results],
         "failed": sum(not r.success for r in results),
@@ -192,13 +187,13 @@ def evaluate_descriptor(
             return kept["figures"]
     image_dir, truth = load_ground_truth(sequence)
     upright = evaluate_poses(rolled, work / "upright", replace(config, pairs=pairs["upright"]))
-    figures = {"upright": pair_figures(upright.results)}
+    figures = {"upright": pair_figures(upright.results, sorted(truth))}
     features = work / "upright" / f"features-{config.extraction.descriptor}.h5"
     if with_rolled:
         turned = evaluate_poses(
             rolled, work / "rolled", replace(config, pairs=pairs["rolled"]), features=features
         )
-        figures["rolled"] = pair_figures(turned.results)
+        figures["rolled"] = pair_figures(turned.results, sorted(truth))
     recon = work / "reconstruction"
     model = recon / "model"
     if not (model / "images.bin").is_file():
