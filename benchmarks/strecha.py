@@ -7,9 +7,11 @@ For every descriptor (``--descriptors``), at the same extraction settings, on ea
   4.8 px of a 3072 px image described at 640 px): the paper's Table 6 (mean and
   median rotation error over consecutive pairs, the paper's figures beside ours), and pose
   AUC@5/10/20 over all pairs and over neighbour pairs (``|i - j| <= 2``);
-- the same with the second image of every pair rolled about its principal point by an angle
-  drawn uniformly over the full circle (:mod:`giftcli.evaluation.rolled_views`, seeded): the
-  real-photo counterpart of an in-plane turn, where an upright descriptor must fail;
+- the same on the neighbour pairs with their second image rolled about its principal point
+  by an angle drawn uniformly over the full circle (:mod:`giftcli.evaluation.rolled_views`,
+  seeded): the real-photo counterpart of an in-plane turn, where an upright descriptor must
+  fail (the wider pairs, which fail for every descriptor upright, would cost the most
+  RANSAC time and add nothing);
 - a reconstruction with the pipeline's own steps (exhaustive pairs, mutual NN,
   ``import-colmap``, ``reconstruct``): registered images, 3D points, mean track length,
   reprojection error, and the cameras' median centre (m) and rotation (deg) errors against the
@@ -179,6 +181,7 @@ def evaluate_descriptor(
         "estimator": config.estimator,
         "threshold_px": config.threshold_px,
         "rolled": str(rolled),
+        "rolled_pairs": f"|i - j| <= {NEIGHBOURS}",
     }
     cache = work / "figures.json"
     if cache.is_file():
@@ -273,9 +276,9 @@ def auc_table(table: dict[str, dict], sequences: list[str]) -> list[str]:
     choice = [s for s in sequences if s in CHOICE]
     test = [s for s in sequences if s in TEST]
     out = [
-        "| descriptor | all pairs | neighbour pairs | rolled: all pairs | rolled: neighbours "
+        "| descriptor | all pairs | neighbour pairs | rolled neighbour pairs "
         "| all pairs, choice / test sequences (AUC@5) | failed (upright / rolled) |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "|---|---:|---:|---:|---:|---:|",
     ]
     for label, rows in table.items():
         if label == "colmap-sift":
@@ -290,7 +293,6 @@ def auc_table(table: dict[str, dict], sequences: list[str]) -> list[str]:
             percent(up["auc_all"]),
             percent(up["auc_neighbours"]),
             percent(turned["auc_all"]) if turned else "-",
-            percent(turned["auc_neighbours"]) if turned else "-",
             " / ".join(split),
             f"{up['failed']} / {turned['failed'] if turned else '-'}",
         ]
@@ -411,6 +413,12 @@ def main(
         for name, folder in folders.items():
             rolled = results / f"rolled-seed{seed}" / name
             upright_pairs, rolled_pairs = write_rolled_sequence(folder, rolled, seed)
+            order = {n: i for i, n in enumerate(sorted({n for p in upright_pairs for n in p}))}
+            rolled_pairs = [
+                turned
+                for turned, (a, b) in zip(rolled_pairs, upright_pairs, strict=True)
+                if abs(order[a] - order[b]) <= NEIGHBOURS
+            ]
             prepared[name] = (rolled, {"upright": rolled / "pairs-upright.txt",
                                        "rolled": rolled / "pairs-rolled.txt"})  # fmt: skip
             write_pairs(prepared[name][1]["upright"], upright_pairs)

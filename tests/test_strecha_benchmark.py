@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from giftcli.evaluation.ground_truth import load_ground_truth, write_strecha_camera
 
 ROOT = Path(__file__).parents[1]
@@ -43,11 +45,12 @@ def test_the_benchmark_reports_poses_rolled_pairs_and_a_reconstruction(tmp_path)
     assert "| fountain-P11 | " in report and "| 0.821 | 1.268 | 0.587 |" in report  # the paper's
     doc = json.loads((results / "strecha.json").read_text())
     figures = doc["table"]["sift"]["fountain-P11"]
-    assert len(figures["upright"]["pose_error"]) == len(figures["rolled"]["pose_error"]) == 28
-    assert figures["upright"]["gap"].count(1) == 7  # consecutive pairs of 8 views
+    assert len(figures["upright"]["pose_error"]) == 28  # every pair of 8 views
+    assert figures["upright"]["gap"].count(1) == 7
+    assert sorted(figures["rolled"]["gap"]) == [1] * 7 + [2] * 6  # the neighbour pairs
     # SIFT holds on the rendered scene upright and rolled alike, and maps every view.
-    upright, rolled = (sorted(figures[p]["pose_error"]) for p in ("upright", "rolled"))
-    assert upright[14] < 2.0 and rolled[14] < 2.0
+    upright, rolled = (np.median(figures[p]["pose_error"]) for p in ("upright", "rolled"))
+    assert upright < 2.0 and rolled < 2.0
     model = figures["reconstruction"]
     assert model["registered"] == model["images"] == 8 and model["centre_error_m"] < 0.1
     # A rerun reports from what the first kept, without the work.
