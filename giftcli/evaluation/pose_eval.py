@@ -13,6 +13,8 @@ import csv
 import io
 import json
 import logging
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -147,14 +149,19 @@ def evaluate_matches(
     """
     keypoints = {n: read_features(features, n).keypoints for n in {n for p in pairs for n in p}}
     resize_max = int(read_attrs(features).get("resize_max", 0))
-    results = []
+    matched = []
     for n0, n1 in pairs:
         idx, _ = read_pair_matches(matches, n0, n1, (len(keypoints[n0]), len(keypoints[n1])))
-        k0, k1 = keypoints[n0][idx[:, 0]], keypoints[n1][idx[:, 1]]
-        results.append(
-            evaluate_pair(sequence, cameras[n0], cameras[n1], k0, k1, config, resize_max)
-        )
-    return results
+        matched.append((n0, n1, keypoints[n0][idx[:, 0]], keypoints[n1][idx[:, 1]]))
+
+    def evaluate(item: tuple[str, str, np.ndarray, np.ndarray]) -> PairResult:
+        n0, n1, k0, k1 = item
+        return evaluate_pair(sequence, cameras[n0], cameras[n1], k0, k1, config, resize_max)
+
+    # Each estimate is seeded and independent, and the estimators release the GIL: one
+    # thread per core gives the same results sooner.
+    with ThreadPoolExecutor(len(os.sched_getaffinity(0))) as pool:
+        return list(pool.map(evaluate, matched))
 
 
 def pairs_by_mode(names: list[str], mode: str | Path) -> list[Pair]:
