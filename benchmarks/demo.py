@@ -30,7 +30,7 @@ from giftcli.sfm.relative_pose import DEFAULT_ESTIMATOR, estimate_relative_pose
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE = Path(__file__).resolve().parent / "demo_scene"
-DESCRIPTORS = ("sift", "gift-dw", "gift")
+DESCRIPTORS = ("sift", giftcli.ExtractSettings().descriptor, "gift")
 MAX_KEYPOINTS = 2048
 PICTURE_PAIR = ("view01.jpg", "view05.jpg")
 MODEL_ROWS = (

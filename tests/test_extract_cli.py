@@ -17,6 +17,8 @@ from conftest import blob_image, make_texture, write_bad_images, write_image
 
 from giftcli import __version__
 from giftcli.cli import cli
+from giftcli.features.descriptors import load_descriptor
+from giftcli.features.presets import DEFAULT_SETTINGS
 from giftcli.io import images
 from giftcli.io.hdf5 import read_features
 from giftcli.io.images import list_images, read_image
@@ -83,7 +85,9 @@ def test_extract_grid_detector(weights_env, image_dir, tmp_path):
     out = tmp_path / "feats.h5"
     result = run(image_dir, "-o", out, "--detector", "grid", "--grid-step", "16", "-q")
     assert result.exit_code == 0, result.output
-    assert len(assert_valid_features(out, "a.jpg", (128, 96)).keypoints) == 8 * 6
+    default = DEFAULT_SETTINGS.descriptor
+    dim = load_descriptor(default, "cpu").dim
+    assert len(assert_valid_features(out, "a.jpg", (128, 96), dim).keypoints) == 8 * 6
     # SIFT needs no weights; the grid step defaults to 8.
     out = tmp_path / "sift.h5"
     result = run(image_dir, "-o", out, "--detector", "grid", "--descriptor", "sift", "-q")
@@ -196,7 +200,7 @@ def test_no_weights_says_how_to_get_them(monkeypatch, image_dir, tmp_path):
     assert result.exit_code == 1
     message = result.stderr.strip()
     assert len(message.splitlines()) == 1 and "Traceback" not in message
-    assert "no weights for 'gift-dw'" in message and "gift train" in message
+    assert f"no weights for '{DEFAULT_SETTINGS.descriptor}'" in message and "gift train" in message
     assert WEIGHTS_ENV in message
 
 
@@ -213,7 +217,8 @@ def test_rerun_skips_done_images_unless_overwrite(weights_env, image_dir, tmp_pa
     assert result.exit_code == 0
     assert len(read_features(out, "a.jpg").keypoints) == 10 < len(first.keypoints)
     result = run(image_dir, "-o", out, "--descriptor", "sift", "--max-keypoints", "10", "-q")
-    assert result.exit_code == 1 and "was made with descriptor='gift-dw'" in result.stderr
+    made_with = f"was made with descriptor='{DEFAULT_SETTINGS.descriptor}'"
+    assert result.exit_code == 1 and made_with in result.stderr
 
 
 def test_python_m_giftcli_help():

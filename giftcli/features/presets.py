@@ -16,16 +16,17 @@ class ExtractSettings:
     always stored in original-image pixels.
     """
 
-    descriptor: str = "gift-dw"
+    descriptor: str = "gift-xf"
     detector: str = "dog"
     max_keypoints: int = 4096
     grid_step: int = 8
     resize_max: int = 640
 
 
-DEFAULT_PRESET = "gift-dw-dog-4k"
+DEFAULT_PRESET = "gift-xf-dog-4k"
 """The name of the default settings, :class:`ExtractSettings`'s field defaults:
-``gift-dw`` on 4096 DoG keypoints."""
+``gift-xf`` on 4096 DoG keypoints, the winner on real photographs upright and rolled
+(docs/model.md, "Which descriptor")."""
 
 DEFAULT_SETTINGS = ExtractSettings()
 """The settings every command uses when none are given (``PRESETS[DEFAULT_PRESET]``)."""
