@@ -100,12 +100,19 @@ def sequence_folders(data: Path, names: list[str]) -> dict[str, Path]:
     return {n: data / n for n in names}
 
 
+def positions(names: list[str]) -> dict[str, int]:
+    """Each image's place in the sequence ``names`` (in order); a rolled copy stands
+    where its image does. Two images are ``abs(difference)`` apart."""
+    return {
+        **{n: i for i, n in enumerate(names)},
+        **{rolled_name(n): i for i, n in enumerate(names)},
+    }
+
+
 def pair_figures(results: list[PairResult], names: list[str]) -> dict:
-    """Per pair: how far apart its images are in the sequence (``names``, in order; a
-    rolled copy stands where its image does), its rotation and pose errors (deg);
-    failures."""
-    position = {n: i for i, n in enumerate(names)}
-    position.update({rolled_name(n): i for i, n in enumerate(names)})
+    """Per pair: how far apart its images are in the sequence (:func:`positions`), its
+    rotation and pose errors (deg); failures."""
+    position = positions(names)
     return {
         "gap": [abs(position[r.name1] - position[r.name0]) for r in results],
         "err_R": [r.err_R_deg for r in results],
@@ -413,11 +420,9 @@ def main(
         for name, folder in folders.items():
             rolled = results / f"rolled-seed{seed}" / name
             upright_pairs, rolled_pairs = write_rolled_sequence(folder, rolled, seed)
-            order = {n: i for i, n in enumerate(sorted({n for p in upright_pairs for n in p}))}
+            place = positions(sorted({n for p in upright_pairs for n in p}))
             rolled_pairs = [
-                turned
-                for turned, (a, b) in zip(rolled_pairs, upright_pairs, strict=True)
-                if abs(order[a] - order[b]) <= NEIGHBOURS
+                (a, b) for a, b in rolled_pairs if abs(place[a] - place[b]) <= NEIGHBOURS
             ]
             prepared[name] = (rolled, {"upright": rolled / "pairs-upright.txt",
                                        "rolled": rolled / "pairs-rolled.txt"})  # fmt: skip

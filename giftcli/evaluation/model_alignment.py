@@ -54,7 +54,7 @@ class CameraErrors:
 
 def camera_errors(model: dict[str, PosedImage], truth: dict[str, PosedImage]) -> CameraErrors:
     """Centre and rotation errors of the images of ``model`` that ``truth`` has, after
-    aligning the model's centres onto the true ones (module doc)."""
+    aligning the model onto the ground truth (:func:`similarity_from_cameras`)."""
     names = sorted(set(model) & set(truth))
     if len(names) < 3:
         return CameraErrors(len(names), math.nan, math.nan)

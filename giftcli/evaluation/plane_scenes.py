@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..runtime.atomic import atomic_write_bytes
+from ..io.images import write_jpeg
 from .ground_truth import PosedImage, pinhole, write_colmap_model
 
 
@@ -169,9 +169,6 @@ def write_posed_scene(
     for camera in cameras:
         view = render_view(quads, camera).astype(np.float32)
         view += rng.normal(0.0, noise_sigma, view.shape).astype(np.float32)
-        bgr = cv2.cvtColor(np.clip(np.round(view), 0, 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
-        ok, data = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-        if not ok:
-            raise RuntimeError(f"could not encode {camera.name}")
-        atomic_write_bytes(output / "images" / camera.name, data.tobytes())
+        picture = np.clip(np.round(view), 0, 255).astype(np.uint8)
+        write_jpeg(output / "images" / camera.name, picture, jpeg_quality)
     write_colmap_model(output / "sparse", cameras)

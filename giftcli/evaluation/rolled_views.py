@@ -16,8 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..io.images import read_image
-from ..runtime.atomic import atomic_write_bytes
+from ..io.images import read_image, write_jpeg
 from ..types import Pair
 from .ground_truth import PosedImage, load_ground_truth, write_strecha_camera
 
@@ -90,9 +89,6 @@ def write_rolled_sequence(
         )
         if not (images / rolled).exists():
             picture = roll_image(read_image(image_dir / name), cameras[name], theta)
-            ok, data = cv2.imencode(
-                ".jpg", picture[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]
-            )
-            atomic_write_bytes(images / rolled, data.tobytes())
+            write_jpeg(images / rolled, picture, jpeg_quality)
     upright = [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
     return upright, [(a, rolled_name(b)) for a, b in upright]

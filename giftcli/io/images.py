@@ -242,6 +242,19 @@ def write_png(path: Path, image: np.ndarray) -> None:
     atomic_write_bytes(Path(path), encode_png(image))
 
 
+def write_jpeg(path: Path, image: np.ndarray, quality: int = 95) -> None:
+    """Write an (H, W, 3) uint8 RGB image as JPEG of ``quality``, atomically.
+
+    Raises:
+        ValueError: OpenCV could not encode it.
+    """
+    bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+    ok, data = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError(f"{path}: OpenCV could not encode the picture as JPEG")
+    atomic_write_bytes(Path(path), data.tobytes())
+
+
 def to_gray(image: np.ndarray) -> np.ndarray:
     """(H, W, 3) RGB uint8 -> (H, W) gray uint8."""
     return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
