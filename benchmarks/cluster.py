@@ -49,15 +49,9 @@ from speed import cpu_description
 from giftcli.cluster.driver import EXTRACT_SHARD_SIZE, MATCH_SHARD_SIZE
 from giftcli.io.colmap.schema import schema_kept
 from giftcli.io.colmap.sinks import ColmapFeatureSink
-from giftcli.io.hdf5 import (
-    H5FeatureSink,
-    H5MatchSink,
-    features_datasets,
-    iter_features,
-    names_to_pair,
-    read_features,
-)
+from giftcli.io.features_file import H5FeatureSink, features_datasets, iter_features, read_features
 from giftcli.io.images import read_image
+from giftcli.io.matches_file import H5MatchSink, names_to_pair
 from giftcli.io.staged_h5 import list_h5_names, read_attrs
 from giftcli.matching.match_pairs import match_provenance
 from giftcli.matching.mutual_nn import MatchConfig, mutual_nn_match

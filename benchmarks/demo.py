@@ -22,8 +22,8 @@ import giftcli
 from giftcli.evaluation.ground_truth import load_ground_truth
 from giftcli.evaluation.pictures import draw_matches
 from giftcli.evaluation.pose_metrics import TABLE_ROWS, format_table
-from giftcli.io.hdf5 import read_pair_matches
 from giftcli.io.images import write_png
+from giftcli.io.matches_file import read_pair_matches
 from giftcli.model.weights import WeightsError
 from giftcli.sfm.reconstruction import ReconstructionError
 from giftcli.sfm.relative_pose import DEFAULT_ESTIMATOR, estimate_relative_pose
@@ -86,7 +86,7 @@ def draw_pair(features: Path, matches: Path, cameras: dict, image_dir: Path, pat
     n0, n1 = PICTURE_PAIR
     k0 = giftcli.read_features(features, n0).keypoints
     k1 = giftcli.read_features(features, n1).keypoints
-    idx, _ = read_pair_matches(matches, n0, n1, (len(k0), len(k1)))
+    idx, _ = read_pair_matches(matches, n0, n1, (k0, k1))
     p0, p1 = k0[idx[:, 0]], k1[idx[:, 1]]
     pose = estimate_relative_pose(p0, p1, cameras[n0].to_pycolmap(), cameras[n1].to_pycolmap())
     picture = draw_matches(

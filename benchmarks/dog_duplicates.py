@@ -21,7 +21,7 @@ from giftcli.data.homography_pairs import load_pairs
 from giftcli.evaluation.pck import evaluate_pck
 from giftcli.features.detectors import DoGDetector
 from giftcli.features.extraction import extract_features, provenance
-from giftcli.io.hdf5 import H5FeatureSink
+from giftcli.io.features_file import H5FeatureSink
 from giftcli.io.images import list_images, read_image
 
 ROOT = Path(__file__).resolve().parents[1]

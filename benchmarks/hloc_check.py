@@ -24,7 +24,7 @@ import click
 import giftcli
 from giftcli.cli.options import colmap_logging
 from giftcli.cli.policy import fail, setup_logging
-from giftcli.io.hdf5 import H5FeatureSource
+from giftcli.io.features_file import H5FeatureSource
 
 
 @click.command()

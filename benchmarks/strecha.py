@@ -56,7 +56,7 @@ from giftcli.evaluation.pose_eval import PoseEvalConfig, evaluate_poses
 from giftcli.evaluation.pose_metrics import PairResult, pose_auc
 from giftcli.evaluation.rolled_views import rolled_name, write_rolled_sequence
 from giftcli.features.presets import DEFAULT_SETTINGS, ExtractSettings
-from giftcli.io.hdf5 import H5FeatureSink, read_features
+from giftcli.io.features_file import H5FeatureSink, read_features
 from giftcli.io.images import ImageError
 from giftcli.io.staged_h5 import read_attrs
 from giftcli.matching.pairs import write_pairs

@@ -28,8 +28,9 @@ from .features.descriptors import DESCRIPTORS, load_descriptor
 from .features.detectors import DETECTORS, make_detector
 from .features.extraction import ExtractReport
 from .features.presets import DEFAULT_PRESET, PRESETS, ExtractSettings
-from .io.hdf5 import read_features, read_matches
+from .io.features_file import read_features
 from .io.images import read_image
+from .io.matches_file import read_matches
 from .matching.match_pairs import MatchReport
 from .matching.mutual_nn import MatchConfig
 from .matching.pairs import make_pairs

@@ -14,6 +14,9 @@ from typing import Protocol
 import cv2
 import numpy as np
 
+UNIT_NORM_TOLERANCE = 0.01
+"""How far a stored descriptor's L2 norm may be from 1 (bf16 rounding)."""
+
 Pair = tuple[str, str]
 """Two image names; pairs are unordered (a file never holds (a, b) and (b, a))."""
 
@@ -92,6 +95,35 @@ class Features:
     scores: np.ndarray  # (N,) float32
     image_size: tuple[int, int]  # (W, H) of the original image
 
+    def problem(self, unit_norm: bool = False) -> str | None:
+        """What is wrong with these arrays as one image's features, or None: shapes that
+        disagree, values that are not finite, keypoints outside the image (1 px of
+        slack), and with ``unit_norm`` descriptor rows whose L2 norm is neither 1 nor 0
+        (within :data:`UNIT_NORM_TOLERANCE`)."""
+        kp, desc, scores = self.keypoints, self.descriptors, self.scores
+        w, h = self.image_size
+        if not (w > 0 and h > 0):
+            return f"image size {w}x{h} is not positive"
+        if kp.ndim != 2 or kp.shape[1] != 2:
+            return f"keypoints have shape {kp.shape}, expected (N, 2)"
+        n = len(kp)
+        if desc.ndim != 2 or (len(desc) != n and n):
+            return f"descriptors have shape {desc.shape}, expected ({n}, D) for {n} keypoints"
+        if scores.shape != (n,):
+            return f"scores have shape {scores.shape}, expected ({n},)"
+        for what, values in (("keypoints", kp), ("descriptors", desc), ("scores", scores)):
+            if not np.isfinite(values).all():
+                bad = int((~np.isfinite(values)).sum())
+                return f"{what} hold {bad} value(s) that are NaN or infinite"
+        if n and not ((kp.min(0) >= -1).all() and kp[:, 0].max() <= w and kp[:, 1].max() <= h):
+            return f"keypoints lie outside the {w}x{h} image"
+        if unit_norm and n and desc.shape[1]:
+            norms = np.linalg.norm(desc.astype(np.float64), axis=1)
+            odd = (np.abs(norms - 1) > UNIT_NORM_TOLERANCE) & (norms > 0)
+            if odd.any():
+                return f"{int(odd.sum())} descriptor(s) are not unit length (gift writes unit rows)"
+        return None
+
 
 class Detector(Protocol):
     """Finds keypoints in an (H, W, 3) uint8 RGB image (:mod:`giftcli.features.detectors`)."""
@@ -116,9 +148,11 @@ class FeatureSource(Protocol):
 
     path: Path
     attrs: dict
+    bad: dict[str, str]  # image: why it is unusable (found by :meth:`shapes`)
 
     def names(self) -> list[str]: ...
     def shapes(self) -> dict[str, tuple[int, int]]: ...
+    def digests(self, names: list[str]) -> dict[str, str]: ...
     def read(self, name: str) -> Features: ...
 
 
@@ -145,6 +179,7 @@ class MatchSink(Protocol):
     """Where matches go; :meth:`close` ends a complete run, :meth:`abort` one stopped by
     an error or an interrupt (keeping what is finished, doing no more work)."""
 
+    def stored_order(self, name0: str, name1: str) -> Pair: ...
     def is_done(self, name0: str, name1: str) -> bool: ...
     def put(self, name0: str, name1: str, matches0: np.ndarray, scores0: np.ndarray) -> None: ...
     def put_file(self, source: Path, pairs: list[Pair]) -> None:

@@ -19,8 +19,9 @@ from giftcli.io.colmap.cameras import read_intrinsics
 from giftcli.io.colmap.schema import ColmapError, read_schema, schema_kept
 from giftcli.io.colmap.sinks import ColmapFeatureSink, ColmapMatchSink
 from giftcli.io.colmap.source import ColmapFeatureSource
-from giftcli.io.hdf5 import MatchInputError, read_features, read_matches
+from giftcli.io.features_file import read_features
 from giftcli.io.images import read_image
+from giftcli.io.matches_file import MatchInputError, read_matches
 from giftcli.io.staged_h5 import OutputMismatchError
 from giftcli.matching.match_pairs import match_pairs
 from giftcli.matching.pairs import pairs_exhaustive

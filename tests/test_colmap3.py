@@ -36,7 +36,7 @@ from giftcli.io.colmap.schema import (
     schema_kept,
 )
 from giftcli.io.colmap.source import ColmapFeatureSource
-from giftcli.io.hdf5 import H5FeatureSource
+from giftcli.io.features_file import H5FeatureSource
 from giftcli.sfm.colmap_import import import_colmap
 from giftcli.sfm.reconstruction import reconstruct
 

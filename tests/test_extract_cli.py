@@ -20,7 +20,7 @@ from giftcli.cli import cli
 from giftcli.features.descriptors import load_descriptor
 from giftcli.features.presets import DEFAULT_SETTINGS
 from giftcli.io import images
-from giftcli.io.hdf5 import read_features
+from giftcli.io.features_file import read_features
 from giftcli.io.images import list_images, read_image
 from giftcli.io.staged_h5 import list_h5_names, read_attrs
 from giftcli.model.precision import DTYPES, resolve_precision
@@ -255,7 +255,7 @@ def test_changed_detector_settings_are_a_settings_mismatch(tmp_path):
     from giftcli.features.descriptors import load_descriptor
     from giftcli.features.detectors import DoGDetector, GridDetector
     from giftcli.features.extraction import provenance
-    from giftcli.io.hdf5 import H5FeatureSink
+    from giftcli.io.features_file import H5FeatureSink
     from giftcli.io.staged_h5 import OutputMismatchError
 
     sift = load_descriptor("sift")

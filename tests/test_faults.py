@@ -30,7 +30,7 @@ from giftcli.features.extraction import describe_cost, extract_features, provena
 from giftcli.features.memory_guard import GB, DescribeCost, MemoryBudgetError, available_bytes
 from giftcli.io import staged_h5
 from giftcli.io.colmap import sinks as colmap_sinks
-from giftcli.io.hdf5 import H5FeatureSink, read_features
+from giftcli.io.features_file import H5FeatureSink, read_features
 from giftcli.io.images import ImageError, list_images, read_image, resized_size
 from giftcli.io.staged_h5 import list_h5_names, read_attrs
 from giftcli.matching import match_pairs as match_features

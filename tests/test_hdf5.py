@@ -10,7 +10,8 @@ import pytest
 from conftest import h5_contents
 
 from giftcli.io import staged_h5
-from giftcli.io.hdf5 import features_datasets, names_to_pair, read_features, read_matches
+from giftcli.io.features_file import features_datasets, read_features
+from giftcli.io.matches_file import names_to_pair, read_matches
 from giftcli.io.staged_h5 import OutputMismatchError, StagedH5Writer, list_h5_names, read_attrs
 from giftcli.types import Features
 
@@ -20,6 +21,7 @@ ATTRS = {"gift_version": "0.1.0", "descriptor": "gift", "weights_sha256": "abc",
 def fake_features(n: int, dim: int = 128, seed: int = 0) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     desc = rng.normal(size=(n, dim)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)  # as gift writes them
     return features_datasets(
         Features(rng.uniform(0, 100, (n, 2)), desc, rng.uniform(size=n), (640, 480))
     )

@@ -11,15 +11,9 @@ import h5py
 import numpy as np
 import pytest
 
-from giftcli.io.hdf5 import (
-    H5FeatureSource,
-    H5MatchSink,
-    MatchInputError,
-    features_datasets,
-    read_match_pairs,
-    read_matches,
-)
+from giftcli.io.features_file import FeaturesError, H5FeatureSource, features_datasets
 from giftcli.io.match_input import validate_match_input
+from giftcli.io.matches_file import H5MatchSink, MatchInputError, read_match_pairs, read_matches
 from giftcli.io.staged_h5 import OutputMismatchError, StagedH5Writer
 from giftcli.matching.match_pairs import match_pairs, match_provenance
 from giftcli.matching.mutual_nn import MatchConfig, mutual_nn_match
@@ -246,5 +240,5 @@ def test_validation_lists_every_problem(features, tmp_path):
         validate_match_input(H5FeatureSource(clash), [("a/b.png", "a-b.png")], "pairs.txt")
     text = tmp_path / "features.txt"
     text.write_text("a.png b.png\n")
-    with pytest.raises(MatchInputError, match="features.txt: not an HDF5"):
+    with pytest.raises(FeaturesError, match="features.txt: not an HDF5"):
         H5FeatureSource(text)

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from giftcli.io.hdf5 import features_datasets
+from giftcli.io.features_file import features_datasets
 from giftcli.io.images import ImageError
 from giftcli.io.staged_h5 import StagedH5Writer
 from giftcli.matching.pairs import (

@@ -18,7 +18,7 @@ from conftest import has_only_colmap3_tables
 
 from giftcli.cli import cli
 from giftcli.features.presets import DEFAULT_PRESET, DEFAULT_SETTINGS, PRESETS
-from giftcli.io.hdf5 import read_matches
+from giftcli.io.matches_file import read_matches
 from giftcli.io.staged_h5 import read_attrs
 
 COMMANDS = [

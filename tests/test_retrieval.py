@@ -8,7 +8,7 @@ import pytest
 from click.testing import CliRunner
 
 from giftcli.cli import cli
-from giftcli.io.hdf5 import H5FeatureSink
+from giftcli.io.features_file import H5FeatureSink
 from giftcli.matching.pairs import make_pairs, read_pairs
 from giftcli.matching.retrieval import kmeans, nearest_neighbours, pairs_retrieval, vlad
 from giftcli.types import Features

@@ -146,3 +146,8 @@ def match(
         report.median_matches,
         report.skipped,
     )
+    if report.failed:
+        fail(
+            f"{len(report.failed)} image(s) with unusable features, their pairs not matched: "
+            + ", ".join(sorted(report.failed))
+        )

@@ -50,14 +50,15 @@ def viz_matches(
 ) -> None:
     """Draw the matches of NAME0 and NAME1: inliers green, outliers red."""
     from ..evaluation.pictures import draw_matches
-    from ..io.hdf5 import read_features, read_pair_matches
+    from ..io.features_file import read_features
     from ..io.images import read_image, write_png
+    from ..io.matches_file import read_pair_matches
     from ..sfm.relative_pose import fundamental_inliers
 
     setup_logging(quiet)
     k0 = read_features(features, name0).keypoints
     k1 = read_features(features, name1).keypoints
-    idx, _ = read_pair_matches(matches_path, name0, name1, (len(k0), len(k1)))
+    idx, _ = read_pair_matches(matches_path, name0, name1, (k0, k1))
     p0, p1 = k0[idx[:, 0]], k1[idx[:, 1]]
     inliers = fundamental_inliers(p0, p1, threshold)
     picture = draw_matches(
@@ -81,7 +82,7 @@ def viz_matches(
 def viz_keypoints(image_dir: Path, features: Path, name: str, output: Path, quiet: bool) -> None:
     """Draw the keypoints of image NAME."""
     from ..evaluation.pictures import draw_keypoints
-    from ..io.hdf5 import read_features
+    from ..io.features_file import read_features
     from ..io.images import read_image, write_png
 
     setup_logging(quiet)

@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from ..features.extraction import ExtractReport, provenance
-from ..io.hdf5 import H5FeatureSource
+from ..io.features_file import H5FeatureSource
 from ..io.images import ImageError, list_images
 from ..matching.match_pairs import MatchReport, match_provenance
 from ..matching.mutual_nn import MatchConfig
@@ -146,7 +146,7 @@ def match_on_cluster(
     from .tasks import MatchJob, match_shard
 
     config = config or MatchConfig()
-    pairs = dedup_pairs(pairs)
+    pairs = [sinks[0].stored_order(*p) for p in dedup_pairs(pairs)]
     report = MatchReport()
     try:
         done = {p for p in pairs if all(s.is_done(*p) for s in sinks)}

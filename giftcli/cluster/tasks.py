@@ -19,7 +19,8 @@ from typing import TypeVar
 
 from ..features.detectors import make_detector
 from ..features.extraction import extract_features, provenance
-from ..io.hdf5 import H5FeatureSink, H5FeatureSource, H5MatchSink, iter_matches0
+from ..io.features_file import FeaturesError, H5FeatureSink, H5FeatureSource
+from ..io.matches_file import H5MatchSink, iter_matches0
 from ..matching.match_pairs import match_pairs
 from ..matching.mutual_nn import MatchConfig
 from ..runtime.output_lock import OutputBusyError
@@ -107,8 +108,12 @@ def match_shard(job: MatchJob, folder: Path, shard: Shard) -> None:
     """Match the shard's pairs into its files; the record holds them with each one's
     number of matches."""
     files = ShardFiles(Path(folder), shard.id)
-    sink = _when_free(lambda: H5MatchSink(files.data, job.attrs))
+    source = H5FeatureSource(Path(job.features))
     pairs = list(shard.items)
-    match_pairs(H5FeatureSource(Path(job.features)), pairs, [sink], job.config, job.device)
+    digests = source.digests(sorted({name for pair in pairs for name in pair}))
+    sink = _when_free(lambda: H5MatchSink(files.data, job.attrs, digests=digests))
+    report = match_pairs(source, pairs, [sink], job.config, job.device)
+    if report.failed:  # the shard fails, and its pairs are listed as failed
+        raise FeaturesError("; ".join(report.failed.values()))
     counts = [int((m0 >= 0).sum()) for _, m0, _ in iter_matches0(files.data, pairs)]
     files.write_record({"pairs": pairs, "num_matches": counts})

@@ -109,7 +109,7 @@ def read_strecha_camera(path: Path) -> PosedImage:
     C = values[21:24]
     if not np.isfinite(values).all():
         raise GroundTruthError(f"{path}: holds a value that is not finite")
-    if not np.allclose(R_c2w @ R_c2w.T, np.eye(3), atol=1e-4):
+    if not np.allclose(R_c2w @ R_c2w.T, np.eye(3), atol=1e-4) or np.linalg.det(R_c2w) < 0:
         raise GroundTruthError(f"{path}: the rotation block is not a rotation matrix")
     if min(values[24], values[25]) < 1:
         size = f"{values[24]:g} x {values[25]:g}"
@@ -150,7 +150,8 @@ def read_colmap_model(model_dir: Path) -> dict[str, PosedImage]:
     """The posed images of a COLMAP model (text or binary), by image name.
 
     Raises:
-        GroundTruthError: the folder holds no readable model.
+        GroundTruthError: the folder holds no readable model, or an image whose pose or
+            camera is not finite, or whose size is not positive.
     """
     import pycolmap
 
@@ -164,7 +165,7 @@ def read_colmap_model(model_dir: Path) -> dict[str, PosedImage]:
             continue
         camera = rec.cameras[image.camera_id]
         pose = image.cam_from_world()
-        out[image.name] = PosedImage(
+        posed = PosedImage(
             image.name,
             int(camera.width),
             int(camera.height),
@@ -173,6 +174,13 @@ def read_colmap_model(model_dir: Path) -> dict[str, PosedImage]:
             np.asarray(pose.rotation.matrix(), np.float64),
             np.asarray(pose.translation, np.float64),
         )
+        numbers = np.concatenate([posed.params, posed.R.ravel(), posed.t])
+        if not np.isfinite(numbers).all() or min(posed.width, posed.height) < 1:
+            raise GroundTruthError(
+                f"{model_dir}: image {image.name}: a pose or camera that is not finite, or "
+                "a size that is not positive"
+            )
+        out[image.name] = posed
     return out
 
 

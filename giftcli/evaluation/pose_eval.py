@@ -22,9 +22,10 @@ import numpy as np
 
 from ..features.extraction import extract
 from ..features.presets import ExtractSettings
-from ..io.hdf5 import H5FeatureSource, read_features, read_pair_matches
+from ..io.features_file import H5FeatureSource, read_features
 from ..io.images import ImageError, resized_size
 from ..io.match_input import check_same_features, validate_match_input
+from ..io.matches_file import read_pair_matches
 from ..io.staged_h5 import read_attrs
 from ..matching.match_pairs import match
 from ..matching.mutual_nn import MatchConfig
@@ -145,13 +146,15 @@ def evaluate_matches(
     """Evaluate every pair from a features file and a matches file.
 
     Raises:
-        MatchInputError: a pair is missing from ``matches`` or has bad indices.
+        MatchInputError: a pair is missing from ``matches``, or its matches do not fit
+            the features (indices, lengths, keypoints digests).
+        FeaturesError: an image's features are unusable.
     """
     keypoints = {n: read_features(features, n).keypoints for n in {n for p in pairs for n in p}}
     resize_max = int(read_attrs(features).get("resize_max", 0))
     matched = []
     for n0, n1 in pairs:
-        idx, _ = read_pair_matches(matches, n0, n1, (len(keypoints[n0]), len(keypoints[n1])))
+        idx, _ = read_pair_matches(matches, n0, n1, (keypoints[n0], keypoints[n1]))
         matched.append((n0, n1, keypoints[n0][idx[:, 0]], keypoints[n1][idx[:, 1]]))
 
     def evaluate(item: tuple[str, str, np.ndarray, np.ndarray]) -> PairResult:

@@ -17,9 +17,9 @@ from .. import __version__
 from ..features.memory_guard import GB, DescribeCost, available_bytes
 from ..io.colmap.schema import schema_kept
 from ..io.colmap.sinks import ColmapFeatureSink
-from ..io.hdf5 import H5FeatureSink
+from ..io.features_file import H5FeatureSink
 from ..io.images import ImageError, list_images, read_image, resize_max, resized_size
-from ..io.text_lists import valid_name
+from ..io.text_lists import name_problem
 from ..model.networks import InputTooSmallError
 from ..runtime.progress import progress_bar
 from ..types import Descriptor, Detector, Features, FeatureSink
@@ -162,11 +162,9 @@ def extract_features(
             for name in bar:
                 path = image_dir / name
                 try:
-                    if not valid_name(name):
-                        raise ImageError(
-                            f"{path}: the name has whitespace, which pairs files cannot "
-                            "hold (COLMAP and hloc split their lines on it); rename the file"
-                        )
+                    problem = name_problem(name)
+                    if problem:
+                        raise ImageError(f"{path}: {problem}")
                     image = read_image(path)
                     h, w = image.shape[:2]
                     if memory_budget is not None:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ..runtime.errors import listing
 from ..types import FeatureSource, Pair
-from .hdf5 import MatchInputError, check_pair_keys
+from .matches_file import MatchInputError, check_pair_keys
 
 FEATURE_PROVENANCE_KEYS = (
     "descriptor",
@@ -27,7 +27,8 @@ def validate_match_input(
     pairs_where: str,
     expected_descriptor: str | None = None,
 ) -> dict[str, tuple[int, int]]:
-    """Check that ``pairs`` can be matched from ``source``; returns its :meth:`shapes`.
+    """Check that ``pairs`` can be matched from ``source``; returns its :meth:`shapes`
+    (images with unusable datasets are in ``source.bad``, for the caller to leave out).
 
     Raises:
         MatchInputError: pairs naming images the source lacks (all listed), features of
@@ -40,12 +41,12 @@ def validate_match_input(
             f"{source.path}: holds {descriptor!r} descriptors, expected {expected_descriptor!r}"
         )
     shapes = source.shapes()
-    missing = sorted({n for pair in pairs for n in pair if n not in shapes})
+    missing = sorted({n for pair in pairs for n in pair if n not in shapes and n not in source.bad})
     if missing:
         raise MatchInputError(
             f"{pairs_where}: {len(missing)} image(s) not in {source.path}: {listing(missing)}"
         )
-    used = sorted({n for pair in pairs for n in pair})
+    used = sorted({n for pair in pairs for n in pair if n in shapes})
     dims = {n: shapes[n][1] for n in used if shapes[n][0] > 0}
     expected_dim = source.attrs.get("descriptor_dim")
     if expected_dim is None and dims:

@@ -19,11 +19,13 @@ the output (and so on its staging folder) from start to :meth:`StagedH5Writer.cl
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 import h5py
@@ -49,15 +51,17 @@ class H5FileError(GiftError, ValueError):
     """An HDF5 file (or staging folder) that cannot be read; the message names it."""
 
 
-def open_h5(path: Path) -> h5py.File:
-    """Open an HDF5 file for reading.
+@contextlib.contextmanager
+def open_h5(path: Path) -> Iterator[h5py.File]:
+    """Open an HDF5 file for reading, as a context; HDF5's own errors while it is read
+    (a file truncated or corrupt past its header) come out as :class:`H5FileError`.
 
     Raises:
         H5FileError: a missing file, not an HDF5 file, or a truncated or corrupt one.
     """
     path = Path(path)
     try:
-        return h5py.File(path, "r")
+        f = h5py.File(path, "r")
     except OSError as e:
         if not path.is_file():
             reason = "no such file"
@@ -66,6 +70,13 @@ def open_h5(path: Path) -> h5py.File:
         else:
             reason = f"cannot read this HDF5 file, truncated or corrupt? ({e})"
         raise H5FileError(f"{path}: {reason}") from e
+    try:
+        with f:
+            yield f
+    except GiftError:
+        raise
+    except (OSError, RuntimeError, KeyError) as e:  # h5py's errors for a damaged file
+        raise H5FileError(f"{path}: cannot read this HDF5 file, truncated or corrupt? ({e})") from e
 
 
 def _fsync(path: Path) -> None:
@@ -236,13 +247,25 @@ class StagedH5Writer:
         atomic_write_text(self.stage / "meta.json", json.dumps(meta))
 
     def _check_same(self, existing: dict, where: str) -> None:
+        """Refuse to add to ``where`` unless it records every one of :attr:`attrs` with
+        the same value (any gift version): a file that another tool wrote (hloc's, without
+        ``gift_version``) cannot be checked to agree."""
+        again = "pass --overwrite or choose another output"
+        if "gift_version" in self.attrs and "gift_version" not in existing:
+            raise OutputMismatchError(
+                f"{where}: not written by gift (no gift_version attribute), so what it "
+                f"holds cannot be checked against this run; {again}"
+            )
         for key, value in self.attrs.items():
-            if key in ("gift_version",):
+            if key == "gift_version":
                 continue
-            if key in existing and existing[key] != value:
+            if key not in existing:
                 raise OutputMismatchError(
-                    f"{where} was made with {key}={existing[key]!r}, not {value!r}; "
-                    "pass --overwrite or choose another output"
+                    f"{where} does not say its {key} (this run: {value!r}); {again}"
+                )
+            if existing[key] != value:
+                raise OutputMismatchError(
+                    f"{where} was made with {key}={existing[key]!r}, not {value!r}; {again}"
                 )
 
     def _staged(self) -> list[Path]:
@@ -265,6 +288,28 @@ class StagedH5Writer:
             with np.load(f) as z:
                 done.add(str(z["__name__"]))
         return done
+
+    def done_values(self, key: str) -> dict[str, np.ndarray | None]:
+        """The dataset ``key`` of every item of :meth:`done_names` (None where an item
+        lacks it), read from the output and the staged work."""
+        values: dict[str, np.ndarray | None] = {}
+
+        def read(f: h5py.File, names: list[str]) -> None:
+            for name in names:
+                entry = f[name]
+                values[name] = entry[key][()] if key in entry else None
+
+        if not self.fresh and self.path.exists():
+            with open_h5(self.path) as f:
+                read(f, list_h5_names(self.path))
+        for sf in self._staged():
+            if sf.suffix == ".h5":
+                with open_h5(sf) as f:
+                    read(f, _staged_names(sf))
+                continue
+            with np.load(sf) as z:
+                values[str(z["__name__"])] = z[key] if key in z.files else None
+        return values
 
     def put(self, name: str, datasets: dict[str, np.ndarray]) -> None:
         """Stage one group (durably; it reaches the output at the next commit)."""

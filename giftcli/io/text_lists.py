@@ -29,6 +29,19 @@ def read_lines(path: Path, what: str, error: type[GiftError]) -> list[tuple[int,
     return [(n, line) for n, line in enumerate(lines, start=1) if line and line[0] != "#"]
 
 
-def valid_name(name: str) -> bool:
-    """Whether a list or pairs file can hold the image name (not empty, no whitespace)."""
-    return bool(name) and not any(c.isspace() for c in name)
+def name_problem(name: str) -> str | None:
+    """Why a list or pairs file (UTF-8 text, split on whitespace) cannot hold the image
+    name, or None: empty, with whitespace, or not valid UTF-8 (a file name in another
+    encoding, which Python keeps as surrogates)."""
+    if not name:
+        return "the name is empty"
+    if any(c.isspace() for c in name):
+        return (
+            "the name has whitespace, which pairs files cannot hold (COLMAP and hloc split "
+            "their lines on it); rename the file"
+        )
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        return "the name is not valid UTF-8 (features and pairs files need it); rename the file"
+    return None

@@ -1,7 +1,7 @@
 """``gift match``: match the features of image pairs into a matches file or a database.
 
 Features come from a :class:`giftcli.types.FeatureSource` (a features file,
-:class:`giftcli.io.hdf5.H5FeatureSource`, or a COLMAP database,
+:class:`giftcli.io.features_file.H5FeatureSource`, or a COLMAP database,
 :class:`giftcli.io.colmap.source.ColmapFeatureSource`) and matches go to one or more
 :class:`giftcli.types.MatchSink` (a matches file, written crash-safe and resumable; or
 a database). Everything is checked before the first pair is matched, so bad input never
@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -24,11 +25,12 @@ from ..io.colmap.schema import schema_kept
 from ..io.colmap.sinks import ColmapMatchSink
 from ..io.colmap.source import ColmapFeatureSource
 from ..io.colmap.verification import VerificationOptions
-from ..io.hdf5 import H5FeatureSource, H5MatchSink, MatchInputError
+from ..io.features_file import FeaturesError, H5FeatureSource
 from ..io.match_input import FEATURE_PROVENANCE_KEYS, validate_match_input
+from ..io.matches_file import H5MatchSink, MatchInputError
 from ..runtime.devices import resolve_device
 from ..runtime.progress import progress_bar
-from ..types import FeatureSource, MatchSink, Pair
+from ..types import Features, FeatureSource, MatchSink, Pair
 from .mutual_nn import MatchConfig, mutual_nn_match
 from .pairs import dedup_pairs, pairs_exhaustive, read_pairs
 
@@ -52,6 +54,7 @@ class MatchReport:
     done: int = 0
     skipped: int = 0
     num_matches: list[int] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)  # image: why its pairs were not matched
     output: Path | None = None
     database: Path | None = None
 
@@ -60,6 +63,20 @@ class MatchReport:
         """The median number of matches of the pairs matched by this run (0 if none)."""
         counts = sorted(self.num_matches)
         return counts[len(counts) // 2] if counts else 0
+
+
+def _read_checked(
+    read: Callable[[str], Features], name: str, report: MatchReport
+) -> Features | None:
+    """An image's features, or None when they are unusable (then in ``report.failed``)."""
+    if name in report.failed:
+        return None
+    try:
+        return read(name)
+    except FeaturesError as e:
+        report.failed[name] = str(e)
+        logger.error("%s", e)
+        return None
 
 
 def match_pairs(
@@ -71,13 +88,15 @@ def match_pairs(
     progress: bool = False,
 ) -> MatchReport:
     """Mutual-NN match every pair not yet in all ``sinks``; closes the sinks, or aborts
-    them after an error or an interrupt (no verification of a partial database).
+    them after an error or an interrupt (no verification of a partial database). The
+    pairs of an image whose features are unusable are left out and the image is in the
+    report's ``failed``; the other pairs are matched.
 
     Call :func:`giftcli.io.match_input.validate_match_input` first: this function
     assumes the pairs fit.
     """
     config = config or MatchConfig()
-    pairs = dedup_pairs(pairs)
+    pairs = [sinks[0].stored_order(*p) for p in dedup_pairs(pairs)]
     report = MatchReport()
     todo = [p for p in pairs if not all(s.is_done(*p) for s in sinks)]
     report.skipped = len(pairs) - len(todo)
@@ -87,8 +106,12 @@ def match_pairs(
     try:
         with progress_bar(todo, "match", progress and bool(todo)) as bar:
             for name0, name1 in bar:
+                features0 = _read_checked(read, name0, report)
+                features1 = _read_checked(read, name1, report)
+                if features0 is None or features1 is None:
+                    continue
                 matches0, scores0 = mutual_nn_match(
-                    read(name0).descriptors, read(name1).descriptors, config, device
+                    features0.descriptors, features1.descriptors, config, device
                 )
                 for sink in sinks:
                     if not sink.is_done(name0, name1):
@@ -151,7 +174,8 @@ def match(
         run: what matches the pairs into the opened outputs (default: this process).
 
     Returns:
-        The report, with the outputs it wrote (``output``, ``database``).
+        The report, with the outputs it wrote (``output``, ``database``) and the images
+        whose pairs were left out because their features are unusable (``failed``).
 
     Raises:
         ValueError: neither features nor a database, or no output.
@@ -180,16 +204,29 @@ def match(
         else:
             pair_list, where = pairs_exhaustive(source.names()), "the exhaustive pairs"
         shapes = validate_match_input(source, pair_list, where, descriptor)
+        bad = {n: source.bad[n] for p in pair_list for n in p if n in source.bad}
+        for reason in bad.values():
+            logger.error("%s", reason)
+        pair_list = [p for p in pair_list if p[0] not in bad and p[1] not in bad]
         sinks: list[MatchSink] = []
         with contextlib.ExitStack() as opened:  # a sink that fails to open aborts those before
             if output is not None:
                 attrs = match_provenance(source.attrs, config)
-                sinks.append(H5MatchSink(output, attrs, overwrite=overwrite))
-                opened.callback(sinks[-1].abort)
+                digests = source.digests(sorted({n for p in pair_list for n in p}))
+                file_sink = H5MatchSink(output, attrs, overwrite=overwrite, digests=digests)
+                sinks.append(file_sink)
+                opened.callback(file_sink.abort)
             if colmap_db is not None:
                 counts = {n: shapes[n][0] for p in pair_list for n in p}
                 sinks.append(ColmapMatchSink(colmap_db, counts, verification))
             opened.pop_all()
         report = run(source, pair_list, sinks, config, device, progress)
+    if output is not None and file_sink.stale:
+        logger.info(
+            "%s: %d pair(s) matched again: their images' keypoints changed since",
+            output,
+            len(file_sink.stale),
+        )
+    report.failed = {**bad, **report.failed}
     report.output, report.database = output, colmap_db
     return report

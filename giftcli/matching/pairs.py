@@ -13,7 +13,7 @@ import h5py
 
 from ..io.images import list_images, read_image_list
 from ..io.staged_h5 import list_h5_names
-from ..io.text_lists import read_lines, valid_name
+from ..io.text_lists import name_problem, read_lines
 from ..runtime.atomic import atomic_write_text
 from ..runtime.errors import GiftError
 from ..types import Pair
@@ -69,8 +69,9 @@ def read_image_names(source: Path) -> list[str]:
 def _check_names(pairs: list[Pair], where: str) -> None:
     for n0, n1 in pairs:
         for n in (n0, n1):
-            if not valid_name(n):
-                raise PairsError(f"{where}: image name {n!r} is empty or has whitespace")
+            problem = name_problem(n)
+            if problem:
+                raise PairsError(f"{where}: image name {n!r}: {problem}")
 
 
 def dedup_pairs(pairs: list[Pair]) -> list[Pair]:

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..io.hdf5 import iter_features
+from ..io.features_file import iter_features
 from ..io.staged_h5 import list_h5_names
 from ..runtime.errors import GiftError
 from ..types import Pair

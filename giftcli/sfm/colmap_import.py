@@ -30,11 +30,13 @@ from ..io.colmap.schema import (
     rewrite_as_schema3,
 )
 from ..io.colmap.verification import VerificationOptions, verify_database
-from ..io.hdf5 import H5FeatureSource, read_features, read_match_pairs, read_pair_matches
+from ..io.features_file import FeaturesError, H5FeatureSource, iter_features
 from ..io.match_input import check_same_features, validate_match_input
+from ..io.matches_file import read_match_pairs, read_pair_matches
 from ..io.staged_h5 import read_attrs
 from ..matching.pairs import dedup_pairs, read_pairs
 from ..runtime.atomic import prepare_output, remove_stale_temporaries, temporary_path
+from ..runtime.errors import listing
 
 
 @dataclass
@@ -102,16 +104,17 @@ def import_colmap(
         read_match_pairs(matches, names) if pairs is None else read_pairs(pairs)
     )
     check_same_features(read_attrs(matches), source.attrs, matches)
-    shapes = validate_match_input(source, pair_list, where)
+    validate_match_input(source, pair_list, where)
+    if source.bad:  # every image is imported: one that is unusable refuses the import
+        raise FeaturesError(listing(sorted(source.bad.values()), 3))
+    points, sizes = {}, {}  # the descriptors are not kept: they are not imported
+    for name, feats in iter_features(features, names):
+        points[name], sizes[name] = feats.keypoints, feats.image_size
     pair_matches = {
-        pair: read_pair_matches(matches, *pair, (shapes[pair[0]][0], shapes[pair[1]][0]))[0]
+        pair: read_pair_matches(matches, *pair, (points[pair[0]], points[pair[1]]))[0]
         for pair in pair_list
     }
-    keypoints, sizes = {}, {}
-    for name in names:
-        feats = read_features(features, name)
-        keypoints[name] = to_colmap_keypoints(feats.keypoints)
-        sizes[name] = (int(feats.image_size[0]), int(feats.image_size[1]))
+    keypoints = {name: to_colmap_keypoints(xy) for name, xy in points.items()}
     cameras = cameras_for(features, sizes, image_dir, camera_model, single_camera, intrinsics)
 
     tmp = temporary_path(database)

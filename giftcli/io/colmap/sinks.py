@@ -10,7 +10,8 @@ import numpy as np
 
 from ...runtime.atomic import prepare_output, remove_stale_temporaries, temporary_path
 from ...types import Features, Pair
-from ..hdf5 import MatchInputError, iter_features, iter_matches0, matches0_to_pairs
+from ..features_file import iter_features
+from ..matches_file import MatchInputError, iter_matches0, matches0_to_pairs
 from ..staged_h5 import OutputMismatchError
 from .cameras import camera_from_image_size
 from .database import (
@@ -186,6 +187,9 @@ class ColmapMatchSink:
                 + ", ".join(differ[:10])
             )
         return images
+
+    def stored_order(self, name0: str, name1: str) -> Pair:
+        return name0, name1  # a database's pairs have no order
 
     def is_done(self, name0: str, name1: str) -> bool:
         return self.db.exists_matches(self.ids[name0], self.ids[name1])

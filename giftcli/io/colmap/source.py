@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ...types import Features
+from ..features_file import FeaturesError, keypoints_digest
 from .database import SIFT_BYTES, decode_descriptors, open_database, read_db_attrs
 from .schema import ColmapError, read_schema
 
@@ -26,6 +27,7 @@ class ColmapFeatureSource:
         import pycolmap
 
         self.path = Path(database)
+        self.bad: dict[str, str] = {}
         if not self.path.is_file():
             raise ColmapError(f"{self.path}: no such database")
         found = read_schema(self.path)  # before pycolmap opens (and upgrades) it
@@ -65,9 +67,22 @@ class ColmapFeatureSource:
             out[name] = (count, dim)
         return out
 
-    def read(self, name: str) -> Features:
+    def digests(self, names: list[str]) -> dict[str, str]:
+        return {n: keypoints_digest(self._keypoints(n)) for n in names}
+
+    def _keypoints(self, name: str) -> np.ndarray:
         image = self._images[name]
-        keypoints = np.asarray(self.db.read_keypoints(image.image_id), np.float32)[:, :2] - 0.5
+        return np.asarray(self.db.read_keypoints(image.image_id), np.float32)[:, :2] - 0.5
+
+    def read(self, name: str) -> Features:
+        """One image's features, checked (:meth:`giftcli.types.Features.problem`).
+
+        Raises:
+            ColmapError: keypoints without descriptors, or counts that differ.
+            FeaturesError: values that are not finite, keypoints outside the image.
+        """
+        image = self._images[name]
+        keypoints = self._keypoints(name)
         if not self.db.exists_descriptors(image.image_id):
             raise ColmapError(f"{self.path}: image {name!r} has keypoints but no descriptors")
         try:
@@ -82,12 +97,16 @@ class ColmapFeatureSource:
                 f"but {len(descriptors)} descriptors"
             )
         camera = self.db.read_camera(image.camera_id)
-        return Features(
+        features = Features(
             keypoints.astype(np.float32),
             descriptors,
             np.ones(len(keypoints), np.float32),
             (int(camera.width), int(camera.height)),
         )
+        problem = features.problem()
+        if problem:
+            raise FeaturesError(f"{self.path}: image {name}: {problem}")
+        return features
 
     def close(self) -> None:
         self.db.close()
