@@ -50,9 +50,9 @@ from giftcli.cluster.driver import EXTRACT_SHARD_SIZE, MATCH_SHARD_SIZE
 from giftcli.io.colmap.schema import schema_kept
 from giftcli.io.colmap.sinks import ColmapFeatureSink
 from giftcli.io.features_file import H5FeatureSink, features_datasets, iter_features, read_features
+from giftcli.io.h5_reading import list_h5_names, read_attrs
 from giftcli.io.images import read_image
 from giftcli.io.matches_file import H5MatchSink, names_to_pair
-from giftcli.io.staged_h5 import list_h5_names, read_attrs
 from giftcli.matching.match_pairs import match_provenance
 from giftcli.matching.mutual_nn import MatchConfig, mutual_nn_match
 from giftcli.matching.pairs import make_pairs

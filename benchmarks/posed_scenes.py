@@ -50,10 +50,11 @@ from giftcli.evaluation.plane_scenes import (
     write_posed_scene,
 )
 from giftcli.evaluation.pose_eval import PoseEvalConfig, evaluate_poses
-from giftcli.features.descriptors import DESCRIPTORS, load_descriptor
+from giftcli.features.descriptors import load_descriptor
 from giftcli.features.detectors import DETECTORS
 from giftcli.features.presets import ExtractSettings
 from giftcli.io.images import ImageError, read_image
+from giftcli.model.registry import DESCRIPTORS
 from giftcli.model.weights import WeightsError
 from giftcli.runtime.atomic import atomic_write_text
 from giftcli.sfm.relative_pose import ESTIMATORS

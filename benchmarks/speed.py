@@ -53,7 +53,8 @@ from giftcli.model.group_features import group_features_from_warps, sample_featu
 from giftcli.model.group_sampling import GIFT_GRID, GroupWarps, warp_group
 from giftcli.model.networks import InstanceNorm, VanillaCNN, l2_normalize, normalize_image
 from giftcli.model.precision import cpu_has_native_bf16
-from giftcli.model.weights import ARCHITECTURES, load_xfeat_net, load_xfeat_state
+from giftcli.model.registry import architecture
+from giftcli.model.weights import load_xfeat_net, load_xfeat_state
 from giftcli.runtime.thread_jobs import in_order
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -216,12 +217,12 @@ def main() -> None:
         raise SystemExit(f"{IMAGE}: only {len(keypoints)} DoG keypoints, {NUM_KEYPOINTS} needed")
     dog = DoGDetector(max_keypoints=NUM_KEYPOINTS).detect(image)
     torch.manual_seed(0)
-    model = build_model(ARCHITECTURES["gift"]).eval()
-    windowed = build_model(ARCHITECTURES["gift-dw"]).eval()
-    on_xfeat = build_model(ARCHITECTURES["gift-xf"])
+    model = build_model(architecture("gift")).eval()
+    windowed = build_model(architecture("gift-dw")).eval()
+    on_xfeat = build_model(architecture("gift-xf"))
     on_xfeat.extractor.net.load_state_dict(load_xfeat_state()[0])
     on_xfeat.eval()
-    upright_xfeat = build_model(ARCHITECTURES["gift-xf-s"])
+    upright_xfeat = build_model(architecture("gift-xf-s"))
     for net in (upright_xfeat.extractor.net, upright_xfeat.patch_extractor.net):
         net.load_state_dict(load_xfeat_state()[0])
     upright_xfeat.eval()

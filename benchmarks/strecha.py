@@ -57,8 +57,8 @@ from giftcli.evaluation.pose_metrics import PairResult, pose_auc
 from giftcli.evaluation.rolled_views import rolled_name, write_rolled_sequence
 from giftcli.features.presets import DEFAULT_SETTINGS, ExtractSettings
 from giftcli.io.features_file import H5FeatureSink, read_features
+from giftcli.io.h5_reading import read_attrs
 from giftcli.io.images import ImageError
-from giftcli.io.staged_h5 import read_attrs
 from giftcli.matching.pairs import write_pairs
 from giftcli.runtime.atomic import atomic_write_text
 from giftcli.sfm.colmap_import import import_colmap

@@ -17,6 +17,7 @@ what it wrote (docs/usage.md, "Using the Python API")::
 """
 
 __version__ = "0.1.0"
+__program__ = "gift"  # the command, and the name of its cache folder
 
 from .runtime.cpu_defaults import apply_cpu_runtime_defaults
 
@@ -24,7 +25,7 @@ apply_cpu_runtime_defaults()
 
 from .dispatch import extract, match
 from .evaluation.pose_eval import PoseEvalConfig, PoseEvalReport, evaluate_poses
-from .features.descriptors import DESCRIPTORS, load_descriptor
+from .features.descriptors import load_descriptor
 from .features.detectors import DETECTORS, make_detector
 from .features.extraction import ExtractReport
 from .features.presets import DEFAULT_PRESET, PRESETS, ExtractSettings
@@ -34,6 +35,7 @@ from .io.matches_file import read_matches
 from .matching.match_pairs import MatchReport
 from .matching.mutual_nn import MatchConfig
 from .matching.pairs import make_pairs
+from .model.registry import DESCRIPTORS
 from .sfm.colmap_import import ImportReport, import_colmap
 from .sfm.reconstruction import ReconstructionReport, reconstruct
 from .types import Features, Keypoints

@@ -16,8 +16,8 @@ import pytest
 import torch
 
 from giftcli.model.descriptor_models import build_model
+from giftcli.model.registry import TRAINABLE, architecture
 from giftcli.model.weights import (
-    ARCHITECTURES,
     WEIGHTS_ENV,
     XFEAT,
     entry_file,
@@ -236,11 +236,11 @@ def random_weights_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A weights folder with seeded random models of every architecture in its manifest,
     and XFeat's published weights (gift-xf's backbone, the xfeat peer) linked in."""
     directory = tmp_path_factory.mktemp("weights")
-    for i, name in enumerate(ARCHITECTURES):
+    for i, name in enumerate(TRAINABLE):
         torch.manual_seed(i)
         register_weights(
             name,
-            build_model(ARCHITECTURES[name]),
+            build_model(architecture(name)),
             directory / f"{name}.pt",
             {"note": "seeded random weights for tests"},
         )

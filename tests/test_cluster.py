@@ -34,8 +34,8 @@ from giftcli.features.descriptors import load_descriptor
 from giftcli.features.detectors import make_detector
 from giftcli.features.extraction import provenance
 from giftcli.io.features_file import H5FeatureSink, H5FeatureSource, read_features
+from giftcli.io.h5_reading import list_h5_names, read_attrs
 from giftcli.io.matches_file import H5MatchSink, read_matches
-from giftcli.io.staged_h5 import list_h5_names, read_attrs
 from giftcli.matching.match_pairs import match_provenance
 from giftcli.matching.mutual_nn import MatchConfig
 from giftcli.matching.pairs import pairs_exhaustive

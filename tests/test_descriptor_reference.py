@@ -14,8 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from giftcli.features.descriptors import DESCRIPTORS, load_descriptor
+from giftcli.features.descriptors import load_descriptor
 from giftcli.features.detectors import make_detector
+from giftcli.model.registry import DESCRIPTORS
 from giftcli.types import Keypoints
 
 REFERENCE = Path(__file__).parent / "data" / "descriptor_reference.npz"

@@ -15,8 +15,8 @@ from conftest import make_texture
 from giftcli.cli import cli
 from giftcli.data.synthetic_views import rotation_homography, scale_homography
 from giftcli.model.descriptor_models import build_model
+from giftcli.model.registry import architecture
 from giftcli.model.weights import (
-    ARCHITECTURES,
     BACKBONE_PREFIX,
     PATCH_BACKBONE_PREFIX,
     load_model,
@@ -46,7 +46,7 @@ def test_views_turn_and_scale_the_keypoints_as_their_homography_does() -> None:
 
 
 def published_gift_xf_s() -> torch.nn.Module:
-    model = build_model(ARCHITECTURES["gift-xf-s"])
+    model = build_model(architecture("gift-xf-s"))
     published, _ = load_xfeat_state()
     model.extractor.net.load_state_dict(published)
     model.patch_extractor.net.load_state_dict(published)
@@ -89,7 +89,7 @@ def test_distillation_brings_the_patch_features_to_the_whole_image_ones(tmp_path
 def gift_xf_file(folder: Path) -> Path:
     torch.manual_seed(3)
     path = folder / "gift-xf.pt"
-    register_weights("gift-xf", build_model(ARCHITECTURES["gift-xf"]), path)
+    register_weights("gift-xf", build_model(architecture("gift-xf")), path)
     return path
 
 

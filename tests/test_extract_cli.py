@@ -21,8 +21,8 @@ from giftcli.features.descriptors import load_descriptor
 from giftcli.features.presets import DEFAULT_SETTINGS
 from giftcli.io import images
 from giftcli.io.features_file import read_features
+from giftcli.io.h5_reading import list_h5_names, read_attrs
 from giftcli.io.images import list_images, read_image
-from giftcli.io.staged_h5 import list_h5_names, read_attrs
 from giftcli.model.precision import DTYPES, resolve_precision
 from giftcli.model.weights import WEIGHTS_ENV, load_model, read_manifest
 

@@ -31,8 +31,8 @@ from giftcli.features.memory_guard import GB, DescribeCost, MemoryBudgetError, a
 from giftcli.io import staged_h5
 from giftcli.io.colmap import sinks as colmap_sinks
 from giftcli.io.features_file import H5FeatureSink, read_features
+from giftcli.io.h5_reading import list_h5_names, read_attrs
 from giftcli.io.images import ImageError, list_images, read_image, resized_size
-from giftcli.io.staged_h5 import list_h5_names, read_attrs
 from giftcli.matching import match_pairs as match_features
 from giftcli.runtime.interrupts import sticky_interrupts
 from giftcli.runtime.output_lock import OutputBusyError, OutputLock

@@ -15,7 +15,7 @@ from giftcli.features.detectors import DoGDetector
 from giftcli.model.descriptor_models import build_model
 from giftcli.model.group_sampling import GIFT_GRID, GIFT_R_GRID
 from giftcli.model.group_windows import GroupWindow, select_windows, usable_depth, window_starts
-from giftcli.model.weights import ARCHITECTURES
+from giftcli.model.registry import architecture
 from giftcli.types import Keypoints
 
 DETECTOR = GroupWindow("detector", depth=8, reference_size=3.0)
@@ -74,7 +74,7 @@ def test_only_the_detector_window_reads_the_orientation(mode):
     """The same keypoints at other DoG angles: ``scale`` descriptors stay the same,
     ``detector`` ones move, and both move with the size (seeded random weights)."""
     torch.manual_seed(0)
-    dw = ARCHITECTURES["gift-dw"]
+    dw = architecture("gift-dw")
     model = build_model(replace(dw, window=replace(dw.window, mode=mode))).eval()
     image = make_texture(96, 128, seed=4)
     xy = np.array([[40.0, 30.0], [80.0, 50.0], [64.0, 48.0]])

@@ -11,8 +11,9 @@ from conftest import h5_contents
 
 from giftcli.io import staged_h5
 from giftcli.io.features_file import features_datasets, read_features
+from giftcli.io.h5_reading import list_h5_names, read_attrs
 from giftcli.io.matches_file import names_to_pair, read_matches
-from giftcli.io.staged_h5 import OutputMismatchError, StagedH5Writer, list_h5_names, read_attrs
+from giftcli.io.staged_h5 import OutputMismatchError, StagedH5Writer
 from giftcli.types import Features
 
 ATTRS = {"gift_version": "0.1.0", "descriptor": "gift", "weights_sha256": "abc", "resize_max": 640}

@@ -14,7 +14,8 @@ from conftest import SHIPPED_WEIGHTS, make_texture, rotate_clockwise
 from giftcli.features.descriptors import load_descriptor
 from giftcli.model.descriptor_models import ModelSettings, build_model
 from giftcli.model.keypoint_patches import PatchReading, keypoint_patches, patch_features
-from giftcli.model.weights import ARCHITECTURES, load_model, load_xfeat_state, register_weights
+from giftcli.model.registry import architecture
+from giftcli.model.weights import load_model, load_xfeat_state, register_weights
 from giftcli.model.xfeat import XFeatBackbone, image_descriptors
 
 READING = PatchReading(size=32, extent=8.0, share=0.5)
@@ -59,17 +60,17 @@ def test_patch_reading_settings_are_checked_and_round_trip() -> None:
     for bad in ({"size": 48}, {"size": 0}, {"extent": 0.0}, {"share": 0.0}, {"share": 1.0}):
         with pytest.raises(ValueError):
             replace(READING, **bad)
-    settings = ARCHITECTURES["gift-xf"]
+    settings = architecture("gift-xf")
     assert settings.patch is not None
     assert ModelSettings.from_dict(settings.to_dict()) == settings
-    assert "patch" not in ARCHITECTURES["gift-dw"].to_dict()  # older manifests stay as they were
+    assert "patch" not in architecture("gift-dw").to_dict()  # older manifests stay as they were
     with pytest.raises(ValueError, match="needs a 'gift' model"):
-        replace(ARCHITECTURES["vcnn"], patch=READING)
-    upright = ARCHITECTURES["gift-xf-s"]
+        replace(architecture("vcnn"), patch=READING)
+    upright = architecture("gift-xf-s")
     assert upright.patch.blocks and upright.image_share
     assert ModelSettings.from_dict(upright.to_dict()) == upright
     assert "blocks" not in settings.to_dict()["patch"] and "image_share" not in settings.to_dict()
-    own_cnn = ARCHITECTURES["gift-dw"]
+    own_cnn = architecture("gift-dw")
     for base, changes, message in (
         (upright, {"patch": replace(upright.patch, blocks=("block9",))}, "unknown backbone"),
         (own_cnn, {"patch": replace(READING, blocks=("block_fusion",))}, "patch backbone"),
@@ -88,7 +89,7 @@ def gift_xf(tmp_path_factory: pytest.TempPathFactory) -> Path:
     torch.manual_seed(0)
     folder = tmp_path_factory.mktemp("w")
     for name in ("gift-xf", "gift-xf-s"):
-        register_weights(name, build_model(ARCHITECTURES[name]), folder / f"{name}.pt")
+        register_weights(name, build_model(architecture(name)), folder / f"{name}.pt")
     return folder
 
 

@@ -18,8 +18,8 @@ from conftest import has_only_colmap3_tables
 
 from giftcli.cli import cli
 from giftcli.features.presets import DEFAULT_PRESET, DEFAULT_SETTINGS, PRESETS
+from giftcli.io.h5_reading import read_attrs
 from giftcli.io.matches_file import read_matches
-from giftcli.io.staged_h5 import read_attrs
 
 COMMANDS = [
     "extract", "pairs", "match", "import-colmap", "reconstruct", "pose-eval", "viz", "train",

@@ -14,7 +14,7 @@ import pytest
 
 from giftcli.evaluation.ground_truth import cam1_from_cam0
 from giftcli.evaluation.pose_metrics import rotation_error_deg
-from giftcli.features.descriptors import DESCRIPTORS
+from giftcli.model.registry import DESCRIPTORS
 
 SCRIPT = Path(__file__).parents[1] / "benchmarks" / "posed_scenes.py"
 

@@ -12,7 +12,7 @@ from conftest import torch_threads
 
 from giftcli.features.detectors import DoGDetector
 from giftcli.model.descriptor_models import build_model
-from giftcli.model.weights import ARCHITECTURES
+from giftcli.model.registry import architecture
 from giftcli.runtime.thread_jobs import in_order, job_slots, map_jobs
 
 CPU = torch.device("cpu")
@@ -67,7 +67,7 @@ def test_an_error_in_a_job_reaches_the_caller(two_threads) -> None:
 @pytest.mark.parametrize("name", ["gift", "gift-dw"])
 def test_descriptors_match_a_one_thread_run(name, texture, two_threads) -> None:
     torch.manual_seed(0)
-    model = build_model(ARCHITECTURES[name]).eval()
+    model = build_model(architecture(name)).eval()
     kps = DoGDetector(max_keypoints=300).detect(texture)
     parallel = model.describe(texture, kps.xy, kps.sizes, kps.angles)
     torch.set_num_threads(1)

@@ -10,6 +10,7 @@ import torch
 
 from giftcli.data.synthetic_views import project_points
 from giftcli.model.group_sampling import GIFT_GRID, GroupGrid
+from giftcli.model.registry import architecture
 from giftcli.training.homography_modes import (
     AUTHORS_MODES,
     MOTION_MIXES,
@@ -247,7 +248,7 @@ def test_drawn_sizes_follow_their_quantile_table() -> None:
 def test_stage2_distances_are_those_of_the_descriptors_describe_writes(tmp_path, texture) -> None:
     """gift-xf's loss sees its whole descriptor: keypoint patch, window centre, embedding."""
     from giftcli.model.descriptor_models import build_model
-    from giftcli.model.weights import ARCHITECTURES, load_xfeat_state
+    from giftcli.model.weights import load_xfeat_state
     from giftcli.training.loss_terms import stage2_terms
 
     cfg = SampleConfig(width=160, height=128, num_points=24, grid_interval=16)
@@ -256,7 +257,7 @@ def test_stage2_distances_are_those_of_the_descriptors_describe_writes(tmp_path,
     )
     assert sample is not None
     torch.manual_seed(0)
-    model = build_model(ARCHITECTURES["gift-xf"])
+    model = build_model(architecture("gift-xf"))
     model.extractor.net.load_state_dict(load_xfeat_state()[0])
     model.eval()
     mining = (0.5, "random", torch.Generator().manual_seed(0))

@@ -13,8 +13,8 @@ import torch
 from conftest import make_texture
 
 from giftcli.model.descriptor_models import build_model
+from giftcli.model.registry import architecture
 from giftcli.model.weights import (
-    ARCHITECTURES,
     WEIGHTS_ENV,
     WeightsError,
     load_model,
@@ -39,20 +39,20 @@ def edit_manifest(directory: Path, name: str, **changes) -> None:
 
 def test_register_and_load_round_trip(tmp_path):
     torch.manual_seed(5)
-    model = build_model(ARCHITECTURES["gift-r"])
+    model = build_model(architecture("gift-r"))
     path = tmp_path / "w" / "gift-r.pt"
     digest = register_weights("gift-r", model, path, {"steps": 3})
     entry = read_manifest(path.parent)["gift-r"]
     assert entry == {
         "file": "gift-r.pt",
         "sha256": digest,
-        "settings": ARCHITECTURES["gift-r"].to_dict(),
+        "settings": architecture("gift-r").to_dict(),
         "trained": {"steps": 3},
     }
     assert sha256_file(path) == digest
     loaded, loaded_digest = load_model("gift-r", directory=path.parent)
     assert loaded_digest == digest and not loaded.training
-    assert loaded.settings == ARCHITECTURES["gift-r"]
+    assert loaded.settings == architecture("gift-r")
     for key, value in model.state_dict().items():
         torch.testing.assert_close(loaded.state_dict()[key], value, rtol=0, atol=0)
     image, kp = make_texture(64, 96), np.array([[30.0, 40.0], [70.0, 20.0]])
@@ -60,13 +60,13 @@ def test_register_and_load_round_trip(tmp_path):
 
 
 def test_a_centre_share_is_stored_and_loaded(tmp_path):
-    settings = replace(ARCHITECTURES["gift-dw"], centre_share=0.25)
+    settings = replace(architecture("gift-dw"), centre_share=0.25)
     torch.manual_seed(5)
     model = build_model(settings)
     path = tmp_path / "gift-dw.pt"
     register_weights("gift-dw", model, path)
     assert read_manifest(tmp_path)["gift-dw"]["settings"]["centre_share"] == 0.25
-    assert "centre_share" not in ARCHITECTURES["gift-dw"].to_dict()  # older manifests
+    assert "centre_share" not in architecture("gift-dw").to_dict()  # older manifests
     loaded, _ = load_model("gift-dw", directory=tmp_path)
     assert loaded.settings == settings and loaded.dim == 32 + 128
     image, kp = make_texture(64, 96), np.array([[30.0, 40.0], [70.0, 20.0]])
@@ -75,7 +75,7 @@ def test_a_centre_share_is_stored_and_loaded(tmp_path):
 
 def test_register_keeps_other_entries(tmp_path):
     for name in ("gift", "vcnn"):
-        register_weights(name, build_model(ARCHITECTURES[name]), tmp_path / f"{name}.pt")
+        register_weights(name, build_model(architecture(name)), tmp_path / f"{name}.pt")
     assert sorted(read_manifest(tmp_path)) == ["gift", "vcnn"]
 
 
@@ -186,8 +186,8 @@ def test_manifest_settings_that_differ_from_the_architecture_are_said(weights_co
     from dataclasses import replace
 
     old = replace(
-        ARCHITECTURES["gift-dw"],
-        window=replace(ARCHITECTURES["gift-dw"].window, interpolate=False),
+        architecture("gift-dw"),
+        window=replace(architecture("gift-dw").window, interpolate=False),
     )
     register_weights("gift-dw", build_model(old), weights_copy / "old-dw.pt")
     with caplog.at_level("WARNING", logger="giftcli"):

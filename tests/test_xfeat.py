@@ -25,8 +25,8 @@ from giftcli.features.descriptors import load_descriptor
 from giftcli.features.detectors import make_detector
 from giftcli.io.images import read_image
 from giftcli.model.descriptor_models import build_model
+from giftcli.model.registry import architecture
 from giftcli.model.weights import (
-    ARCHITECTURES,
     BACKBONE_PREFIX,
     PATCH_BACKBONE_PREFIX,
     XFEAT,
@@ -113,7 +113,7 @@ def test_backbone_pads_to_multiples_of_32_px() -> None:
 
 def test_gift_xf_ships_its_group_cnns_only(tmp_path: Path) -> None:
     torch.manual_seed(0)
-    model = build_model(ARCHITECTURES["gift-xf"])
+    model = build_model(architecture("gift-xf"))
     path = tmp_path / "w" / "gift-xf.pt"
     register_weights("gift-xf", model, path)
     stored = torch.load(path, weights_only=True)
@@ -129,7 +129,7 @@ def test_gift_xf_ships_its_group_cnns_only(tmp_path: Path) -> None:
 def test_gift_xf_s_ships_its_group_cnns_and_patch_block_only(tmp_path: Path) -> None:
     torch.manual_seed(0)
     path = tmp_path / "w" / "gift-xf-s.pt"
-    register_weights("gift-xf-s", build_model(ARCHITECTURES["gift-xf-s"]), path)
+    register_weights("gift-xf-s", build_model(architecture("gift-xf-s")), path)
     stored = torch.load(path, weights_only=True)
     assert not any(k.startswith(BACKBONE_PREFIX) for k in stored)
     patch_keys = {k for k in stored if k.startswith(PATCH_BACKBONE_PREFIX)}
@@ -287,7 +287,7 @@ def test_train_gift_xf_on_the_embedding_alone(tmp_path: Path) -> None:
     assert not all(torch.equal(wb[k], wc[k]) for k in wb)
     model, _ = load_model("gift-xf", directory=b.parent)  # registered as it is read
     assert model.settings.centre_share == 0.9
-    assert model.settings.patch == ARCHITECTURES["gift-xf"].patch
+    assert model.settings.patch == architecture("gift-xf").patch
     assert model.dim == 64 + 64 + 128
 
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import click
 
-from .. import __version__
+from .. import __program__, __version__
 from .bench import bench
 from .colmap import import_colmap, reconstruct
 from .extract import extract
@@ -19,7 +19,7 @@ from .viz import viz
 
 
 @click.group(cls=GiftGroup, context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="gift")
+@click.version_option(__version__, prog_name=__program__)
 @click.option(
     "--debug",
     is_flag=True,
@@ -43,4 +43,4 @@ cli.add_command(train)
 
 def main() -> None:
     """Console-script entry point."""
-    cli(prog_name="gift")
+    cli(prog_name=__program__)

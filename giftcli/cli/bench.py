@@ -9,6 +9,7 @@ import click
 from ..data.synthetic_views import ER_MAX_DEG, SPLITS
 from ..evaluation.sweeps import SWEEPS
 from ..features.presets import DEFAULT_SETTINGS
+from ..model.registry import COMPARED
 from .options import (
     descriptor_choice,
     detector_option,
@@ -47,7 +48,7 @@ descriptor_option = click.option(
     "descriptor_names",
     type=descriptor_choice,
     multiple=True,
-    default=tuple(dict.fromkeys((DEFAULT_SETTINGS.descriptor, "gift", "xfeat", "sift"))),
+    default=tuple(dict.fromkeys((DEFAULT_SETTINGS.descriptor, *COMPARED))),
     show_default=True,
     help="repeat to compare several at the same keypoints",
 )

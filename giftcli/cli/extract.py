@@ -15,6 +15,7 @@ from .options import (
     cluster_option,
     colmap_schema_option,
     descriptor_choice,
+    descriptors_epilog,
     detector_option,
     device_option,
     existing_file,
@@ -30,7 +31,7 @@ SETTINGS = ("descriptor", "detector", "max_keypoints", "grid_step", "resize_max"
 """The options that :class:`giftcli.features.presets.ExtractSettings` holds."""
 
 
-@click.command()
+@click.command(epilog=descriptors_epilog)
 @click.argument("image_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option("-o", "--output", type=output_file, help="features file (hloc HDF5 layout)")
 @click.option(
@@ -53,7 +54,11 @@ SETTINGS = ("descriptor", "detector", "max_keypoints", "grid_step", "resize_max"
 )
 @detector_option
 @click.option(
-    "--descriptor", type=descriptor_choice, default=DEFAULT_SETTINGS.descriptor, show_default=True
+    "--descriptor",
+    type=descriptor_choice,
+    default=DEFAULT_SETTINGS.descriptor,
+    show_default=True,
+    help="what describes the keypoints (the list below)",
 )
 @click.option(
     "--max-keypoints",

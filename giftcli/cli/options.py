@@ -6,11 +6,11 @@ from pathlib import Path
 
 import click
 
-from ..features.descriptors import DESCRIPTORS
 from ..features.detectors import DETECTORS
 from ..features.presets import DEFAULT_SETTINGS
 from ..io.colmap.schema import SCHEMAS
 from ..model.precision import PRECISIONS
+from ..model.registry import DESCRIPTORS, REGISTRY
 from ..runtime.devices import DEVICE_CHOICES
 
 existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
@@ -45,6 +45,10 @@ colmap_schema_option = click.option(
     "open. Default: 3 for a new database; an existing one keeps its own",
 )
 descriptor_choice = click.Choice(DESCRIPTORS)
+descriptors_epilog = "\b\nDescriptors (--descriptor):\n" + "\n".join(
+    f"  {name:<10} {spec.summary}" for name, spec in REGISTRY.items()
+)
+"""The one-line description of every descriptor, for the help of the commands that take one."""
 detector_option = click.option(
     "--detector",
     type=click.Choice(sorted(DETECTORS)),

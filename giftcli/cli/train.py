@@ -8,7 +8,7 @@ import click
 
 from ..features.presets import DEFAULT_SETTINGS
 from ..model.group_sampling import BLURS
-from ..model.weights import ARCHITECTURES
+from ..model.registry import TRAINABLE
 from ..model.xfeat import DESCRIPTOR_BLOCKS
 from ..training.homography_modes import MOTION_MIXES
 from ..training.samples import DOG_SIZES
@@ -28,7 +28,7 @@ from .policy import fail, logger, setup_logging, usage_error
 )
 @click.option(
     "--model",
-    type=click.Choice(sorted(ARCHITECTURES)),
+    type=click.Choice(sorted(TRAINABLE)),
     default=DEFAULT_SETTINGS.descriptor,
     show_default=True,
     help="gift-dw: gift with group windows at the detected scale and orientation",

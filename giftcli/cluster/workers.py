@@ -25,19 +25,13 @@ from pathlib import Path
 from distributed import WorkerPlugin, get_worker
 
 from .. import __version__
-from ..features.descriptors import (
-    AnyDescriptor,
-    LearnedDescriptor,
-    XFeatDescriptor,
-    load_descriptor,
-)
+from ..features.descriptors import AnyDescriptor, load_descriptor
+from ..model.registry import descriptor_spec
 from ..model.weights import (
-    XFEAT,
     WeightsError,
     backbone_dir,
     entry_file,
     read_manifest,
-    stored_name,
     weights_dir,
 )
 from .engine import ClusterError
@@ -90,14 +84,11 @@ class DescriptorPlugin(WorkerPlugin):
             WeightsError: the weights file changed since the driver loaded it.
         """
         directory = weights or weights_dir()
-        own_name = stored_name(descriptor.name)
-        needed: dict[str, Path] = {}
-        if isinstance(descriptor, LearnedDescriptor):
-            needed[own_name] = directory
-            if descriptor.model.settings.pretrained_backbone:
-                needed[XFEAT] = backbone_dir(directory)
-        elif isinstance(descriptor, XFeatDescriptor):
-            needed[XFEAT] = directory
+        entries = descriptor_spec(descriptor.name).weights_entries()
+        own_name = entries[0] if entries else None  # the descriptor's own file
+        needed = {  # a model's XFeat backbone comes from where the model finds it
+            entry: backbone_dir(directory) if entry != own_name else directory for entry in entries
+        }
         files = {}
         for name, folder in needed.items():
             entry = read_manifest(folder)[name]

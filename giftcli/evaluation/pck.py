@@ -23,9 +23,9 @@ import numpy as np
 
 from ..data.homography_pairs import HPATCHES_MAX_SIDE, HomographyPair, adjust_homography
 from ..data.synthetic_views import SPLITS, project_points
-from ..features.descriptors import DESCRIPTORS
 from ..io.images import read_image, resize_max
 from ..matching.mutual_nn import nearest_neighbours
+from ..model.registry import DESCRIPTORS
 from ..runtime.progress import progress_bar
 from ..types import Descriptor, Detector, Features
 

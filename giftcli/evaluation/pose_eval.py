@@ -23,10 +23,10 @@ import numpy as np
 from ..features.extraction import extract
 from ..features.presets import ExtractSettings
 from ..io.features_file import H5FeatureSource, read_features
+from ..io.h5_reading import read_attrs
 from ..io.images import ImageError, resized_size
 from ..io.match_input import check_same_features, validate_match_input
 from ..io.matches_file import read_pair_matches
-from ..io.staged_h5 import read_attrs
 from ..matching.match_pairs import match
 from ..matching.mutual_nn import MatchConfig
 from ..matching.pairs import pairs_exhaustive, pairs_sequential, read_pairs, write_pairs

@@ -21,38 +21,17 @@ import numpy as np
 import torch
 
 from ..io.images import to_gray
-from ..model.descriptor_models import GIFTModel, VCNNModel
+from ..model.descriptor_models import GROUP_KIND, GIFTModel, VCNNModel
 from ..model.networks import l2_normalize
 from ..model.precision import DTYPES, resolve_precision
-from ..model.weights import (
-    ARCHITECTURES,
-    READINGS,
-    XFEAT,
-    WeightsError,
-    load_model,
-    load_xfeat_net,
-)
-from ..model.xfeat import XFeatNet, image_descriptors
+from ..model.registry import SIFT_PEER, XFEAT_PEER, descriptor_spec
+from ..model.weights import WeightsError, load_model, load_xfeat_net
+from ..model.xfeat import XFEAT, XFeatNet, image_descriptors
 from ..runtime.devices import resolve_device
 from ..types import Keypoints
 from .presets import DEFAULT_SETTINGS
 
 logger = logging.getLogger("giftcli")
-
-DESCRIPTORS = (
-    "gift",
-    "gift-dw",
-    "gift-s",
-    "gift-xf",
-    "gift-xf-s",
-    "gift-r",
-    "vcnn",
-    "xfeat",
-    "sift",
-)
-"""The descriptors by name (``--descriptor``), in table order: every learned
-architecture of :data:`giftcli.model.weights.ARCHITECTURES`, the upright reading
-``gift-s`` (:data:`giftcli.model.weights.READINGS`), and the peers XFeat and SIFT."""
 
 
 def as_keypoints(keypoints: Keypoints | np.ndarray) -> Keypoints:
@@ -72,7 +51,7 @@ class LearnedDescriptor:
         self.dim = model.dim
         self.precision = precision
         settings = model.settings
-        self.uses_orientation = settings.kind == "gift" and settings.window.follows_orientation(
+        self.uses_orientation = settings.kind == GROUP_KIND and settings.window.follows_orientation(
             settings.grid
         )
         """Whether the descriptor depends on the keypoints' detected orientation; the
@@ -92,7 +71,7 @@ class LearnedDescriptor:
 class SIFTDescriptor:
     """OpenCV SIFT descriptors at given keypoints, L2-normalised floats."""
 
-    name = "sift"
+    name = SIFT_PEER
     dim = 128
     sha256 = ""
     precision = "fp32"
@@ -154,10 +133,11 @@ def load_descriptor(
     weights: Path | None = None,
     precision: str = "auto",
 ) -> AnyDescriptor:
-    """Build a descriptor by registry name; learned ones load from the weights manifest.
+    """Build a descriptor by name (:mod:`giftcli.model.registry`); learned ones load from
+    the weights manifest.
 
     Args:
-        name: one of :data:`DESCRIPTORS`.
+        name: one of :data:`giftcli.model.registry.DESCRIPTORS`.
         device: ``auto``, ``cpu``, ``cuda`` or a torch device: where learned models run.
         weights: a weights folder with a ``manifest.json`` (default: the shipped one).
         precision: ``auto``, ``fp32`` or ``bf16`` (see giftcli/model/precision.py).
@@ -166,14 +146,12 @@ def load_descriptor(
         ValueError: an unknown name.
         WeightsError: the weights are missing or do not fit.
     """
-    peers = ("sift", XFEAT)
-    if name not in DESCRIPTORS or (name not in peers and name not in {*ARCHITECTURES, *READINGS}):
-        raise ValueError(f"unknown descriptor {name!r}; choose from {list(DESCRIPTORS)}")
+    spec = descriptor_spec(name)
     device = resolve_device(device)
     precision = resolve_precision(precision, device)
-    if name == "sift":
+    if spec.family == SIFT_PEER:
         return SIFTDescriptor()
-    if name == XFEAT:
+    if spec.family == XFEAT_PEER:
         return XFeatDescriptor(*load_xfeat_net(device, weights))
     model, digest = load_model(name, device, weights)
     return LearnedDescriptor(name, model, digest, precision)

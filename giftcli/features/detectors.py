@@ -10,7 +10,7 @@ import torch
 
 from ..io.images import to_gray
 from ..model.weights import load_xfeat_net
-from ..model.xfeat import detect_keypoints, keypoint_heatmap, xfeat_input
+from ..model.xfeat import XFEAT, detect_keypoints, keypoint_heatmap, xfeat_input
 from ..runtime.devices import resolve_device
 from ..types import Keypoints
 
@@ -111,7 +111,7 @@ class XFeatDetector:
     placeholder of :meth:`Keypoints.from_xy` (``measured`` is False).
     """
 
-    name = "xfeat"
+    name = XFEAT
 
     def __init__(
         self,
@@ -157,7 +157,7 @@ class XFeatDetector:
         return kps
 
 
-DETECTORS = {"dog": DoGDetector, "xfeat": XFeatDetector, "grid": GridDetector}
+DETECTORS = {"dog": DoGDetector, XFEAT: XFeatDetector, "grid": GridDetector}
 """The detectors by name (``--detector``)."""
 
 

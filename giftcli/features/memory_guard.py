@@ -3,7 +3,8 @@
 Detecting and describing an image needs memory in proportion to its pixels (after
 ``--resize-max``): the CNN's feature maps over the group warps for the GIFT
 descriptors, one CNN pass for ``vcnn``, OpenCV's scale space for ``sift`` and the DoG
-detector; and a little per keypoint. The costs below are peak resident memory above
+detector; and a little per keypoint. The costs (each descriptor's in
+:mod:`giftcli.model.registry`) are peak resident memory above
 the process's own (libraries, weights), measured with ``/usr/bin/time -v`` on the CPU
 at 0.5 to 4 megapixels, with DoG and with dense grids: the largest per-megapixel figure
 of any size and run, plus about 10 % (the describe passes that run side by side make
@@ -18,34 +19,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..io.images import ImageError, resized_size
+from ..model.registry import descriptor_spec
 
 GB = 1e9
-
-BYTES_PER_MEGAPIXEL = {
-    "gift": 1.8e9,
-    "gift-dw": 3.1e9,
-    "gift-s": 1.8e9,
-    "gift-r": 3.2e9,
-    "gift-xf": 1.3e9,
-    "gift-xf-s": 1.0e9,
-    "vcnn": 0.5e9,
-    "xfeat": 0.25e9,
-    "sift": 0.25e9,
-}
-"""Peak memory per megapixel described, by descriptor (DoG detection included)."""
-
-BYTES_PER_KEYPOINT = {
-    "gift": 3000,
-    "gift-dw": 3000,
-    "gift-s": 3000,
-    "gift-r": 3000,
-    "gift-xf": 3000,
-    "gift-xf-s": 3000,
-    "vcnn": 500,
-    "xfeat": 500,
-    "sift": 2000,
-}
-"""Peak memory per keypoint described, by descriptor."""
 
 FIXED_BYTES = 100_000_000
 """Added to every estimate: buffers that do not grow with the image."""
@@ -73,8 +49,8 @@ class DescribeCost:
         keypoints = self.max_keypoints + self.keypoints_per_megapixel * megapixels
         return int(
             FIXED_BYTES
-            + BYTES_PER_MEGAPIXEL[self.descriptor] * megapixels
-            + BYTES_PER_KEYPOINT[self.descriptor] * keypoints
+            + descriptor_spec(self.descriptor).bytes_per_megapixel * megapixels
+            + descriptor_spec(self.descriptor).bytes_per_keypoint * keypoints
         )
 
     def fitting_side(self, width: int, height: int, budget: int) -> int:
@@ -102,10 +78,11 @@ class DescribeCost:
             return
         side = self.fitting_side(width, height, budget)
         advice = f"use --resize-max {side} or less" if side else "free some memory"
+        per_megapixel = descriptor_spec(self.descriptor).bytes_per_megapixel / GB
         raise MemoryBudgetError(
             f"{path}: describing it with {self.descriptor} at {work[0]}x{work[1]} px needs "
             f"about {need / GB:.1f} GB, more than the {budget / GB:.1f} GB available; "
-            f"{advice} (about {BYTES_PER_MEGAPIXEL[self.descriptor] / GB:.2f} GB per megapixel)"
+            f"{advice} (about {per_megapixel:.2f} GB per megapixel)"
         )
 
 

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ..model.registry import DEFAULT_DESCRIPTOR, DESCRIPTORS, PAPER_DESCRIPTOR, SIFT_PEER
+from ..model.xfeat import XFEAT
+
 
 @dataclass(frozen=True)
 class ExtractSettings:
@@ -16,35 +19,26 @@ class ExtractSettings:
     always stored in original-image pixels.
     """
 
-    descriptor: str = "gift-xf"
+    descriptor: str = DEFAULT_DESCRIPTOR
     detector: str = "dog"
     max_keypoints: int = 4096
     grid_step: int = 8
     resize_max: int = 640
 
 
-DEFAULT_PRESET = "gift-xf-dog-4k"
+DEFAULT_PRESET = f"{DEFAULT_DESCRIPTOR}-dog-4k"
 """The name of the default settings, :class:`ExtractSettings`'s field defaults:
-``gift-xf`` on 4096 DoG keypoints, the winner on real photographs upright and rolled
-(docs/model.md, "Which descriptor")."""
+the default descriptor on 4096 DoG keypoints (:data:`giftcli.model.registry.DEFAULT_DESCRIPTOR`)."""
 
 DEFAULT_SETTINGS = ExtractSettings()
 """The settings every command uses when none are given (``PRESETS[DEFAULT_PRESET]``)."""
 
 PRESETS: dict[str, ExtractSettings] = {
-    "gift-dog-4k": ExtractSettings("gift"),
-    "gift-r-dog-4k": ExtractSettings("gift-r"),
-    "gift-dw-dog-4k": ExtractSettings("gift-dw"),
-    "gift-s-dog-4k": ExtractSettings("gift-s"),
-    "gift-xf-dog-4k": ExtractSettings("gift-xf"),
-    "gift-xf-s-dog-4k": ExtractSettings("gift-xf-s"),
-    "xfeat-dog-4k": ExtractSettings("xfeat"),
-    "xfeat-xfeat-4k": ExtractSettings("xfeat", detector="xfeat"),
-    "vcnn-dog-4k": ExtractSettings("vcnn"),
-    "sift-dog-4k": ExtractSettings("sift"),
-    "gift-dog-2k": ExtractSettings("gift", max_keypoints=2048),
-    "sift-dog-2k": ExtractSettings("sift", max_keypoints=2048),
-    "gift-grid-8": ExtractSettings("gift", detector="grid", grid_step=8),
+    **{f"{name}-dog-4k": ExtractSettings(name) for name in DESCRIPTORS},
+    f"{XFEAT}-{XFEAT}-4k": ExtractSettings(XFEAT, detector=XFEAT),
+    f"{PAPER_DESCRIPTOR}-dog-2k": ExtractSettings(PAPER_DESCRIPTOR, max_keypoints=2048),
+    f"{SIFT_PEER}-dog-2k": ExtractSettings(SIFT_PEER, max_keypoints=2048),
+    f"{PAPER_DESCRIPTOR}-grid-8": ExtractSettings(PAPER_DESCRIPTOR, detector="grid", grid_step=8),
 }
 """The common settings by name: ``<descriptor>-<detector>-<keypoints or grid step>``, at
 the default ``resize_max`` of 640 px (:data:`DEFAULT_PRESET` is ``gift extract``'s)."""

@@ -27,7 +27,8 @@ import numpy as np
 
 from ..runtime.errors import GiftError
 from ..types import Features
-from .staged_h5 import StagedH5Writer, list_h5_names, open_h5, read_attrs
+from .h5_reading import list_h5_names, open_h5, read_attrs
+from .staged_h5 import StagedH5Writer
 
 DATASETS = ("keypoints", "descriptors", "scores", "image_size")
 """What every image group holds (more datasets are allowed and ignored)."""

@@ -28,7 +28,8 @@ import numpy as np
 from ..runtime.errors import GiftError, listing
 from ..types import Pair
 from .features_file import NotInFileError, keypoints_digest
-from .staged_h5 import StagedH5Writer, open_h5
+from .h5_reading import open_h5
+from .staged_h5 import StagedH5Writer
 
 logger = logging.getLogger("giftcli")
 

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import h5py
 
+from ..io.h5_reading import list_h5_names
 from ..io.images import list_images, read_image_list
-from ..io.staged_h5 import list_h5_names
 from ..io.text_lists import name_problem, read_lines
 from ..runtime.atomic import atomic_write_text
 from ..runtime.errors import GiftError

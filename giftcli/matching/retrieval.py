@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from ..io.features_file import iter_features
-from ..io.staged_h5 import list_h5_names
+from ..io.h5_reading import list_h5_names
 from ..runtime.errors import GiftError
 from ..types import Pair
 

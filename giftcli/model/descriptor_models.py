@@ -14,9 +14,12 @@ from .group_sampling import GroupGrid
 from .group_windows import GroupWindow, select_windows, usable_depth, window_starts
 from .keypoint_patches import PatchReading, patch_features
 from .networks import BilinearGroupEmbedder, VanillaCNN, l2_normalize, normalize_image
-from .xfeat import DESCRIPTOR_BLOCKS, XFeatBackbone, image_descriptors
+from .xfeat import DESCRIPTOR_BLOCKS, XFEAT, XFeatBackbone, image_descriptors
 
-BACKBONES = ("cnn", "xfeat")
+GROUP_KIND, PLAIN_KIND = "gift", "vcnn"
+"""The two kinds of model (:attr:`ModelSettings.kind`), as manifests record them."""
+
+BACKBONES = ("cnn", XFEAT)
 """The networks a GIFT model can run on its warps (:attr:`ModelSettings.backbone`)."""
 
 KEYPOINT_CHUNK = 4096
@@ -66,10 +69,10 @@ class ModelSettings:
             raise ValueError(f"unknown backbone {self.backbone!r}; choose from {list(BACKBONES)}")
         if not 0.0 <= self.centre_share < 1.0:
             raise ValueError(f"centre_share must be in [0, 1), got {self.centre_share}")
-        if self.patch is not None and self.kind != "gift":
+        if self.patch is not None and self.kind != GROUP_KIND:
             raise ValueError(f"a patch reading needs a 'gift' model, not {self.kind!r}")
         patch_blocks = self.patch.blocks if self.patch else ()
-        on_pretrained = self.kind == "gift" and self.pretrained_backbone
+        on_pretrained = self.kind == GROUP_KIND and self.pretrained_backbone
         if self.tuned_blocks and not on_pretrained:
             raise ValueError("tuned backbone blocks need a 'gift' model on a pretrained backbone")
         if patch_blocks and not on_pretrained:
@@ -95,7 +98,7 @@ class ModelSettings:
             "cnn_channels": list(self.cnn_channels),
             "cnn_pool_after": list(self.cnn_pool_after),
         }
-        if self.kind == "gift":
+        if self.kind == GROUP_KIND:
             d.update(grid=self.grid.to_dict(), alpha=self.alpha, beta=self.beta)
             d["window"] = self.window.to_dict()
             if self.centre_share:  # manifests from before the setting stay as they were
@@ -113,13 +116,13 @@ class ModelSettings:
     @classmethod
     def from_dict(cls, d: dict) -> ModelSettings:
         kind = d.get("kind")
-        if kind not in ("gift", "vcnn"):
+        if kind not in (GROUP_KIND, PLAIN_KIND):
             raise ValueError(f"unknown model kind {kind!r}; expected 'gift' or 'vcnn'")
         return cls(
             kind=kind,
             cnn_channels=tuple(int(c) for c in d["cnn_channels"]),
             cnn_pool_after=tuple(int(p) for p in d["cnn_pool_after"]),
-            grid=GroupGrid.from_dict(d["grid"]) if kind == "gift" else None,
+            grid=GroupGrid.from_dict(d["grid"]) if kind == GROUP_KIND else None,
             alpha=int(d.get("alpha", 8)),
             beta=int(d.get("beta", 16)),
             window=GroupWindow.from_dict(d.get("window")),
@@ -142,7 +145,7 @@ class GIFTModel(nn.Module):
         self.grid = settings.grid
         self.extractor = (
             XFeatBackbone()
-            if settings.backbone == "xfeat"
+            if settings.backbone == XFEAT
             else VanillaCNN(settings.cnn_channels, settings.cnn_pool_after)
         )
         self.embedder = BilinearGroupEmbedder(
@@ -324,4 +327,4 @@ def describe_with_cnn(
 
 def build_model(settings: ModelSettings) -> GIFTModel | VCNNModel:
     """A fresh (randomly initialised) model with the given architecture."""
-    return GIFTModel(settings) if settings.kind == "gift" else VCNNModel(settings)
+    return GIFTModel(settings) if settings.kind == GROUP_KIND else VCNNModel(settings)

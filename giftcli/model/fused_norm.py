@@ -31,6 +31,8 @@ from pathlib import Path
 
 import torch
 
+from .. import __program__
+
 SOURCE = Path(__file__).with_suffix(".c")
 FLAGS = ("-O3", "-march=native", "-shared", "-fPIC", "-pthread")
 ENV_SWITCH = "GIFT_FUSED_NORM"
@@ -45,7 +47,7 @@ _enabled = True
 def cache_dir() -> Path:
     """Where the compiled kernel is kept: ``$XDG_CACHE_HOME/gift`` or ``~/.cache/gift``."""
     base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "gift"
+    return Path(base) / __program__
 
 
 def _cpu_signature() -> str:

@@ -28,6 +28,10 @@ from torch import nn
 
 from .networks import l2_normalize
 
+XFEAT = "xfeat"
+"""XFeat's name in gift: its weights' manifest entry, the backbone, detector and
+descriptor that run its network."""
+
 STRIDE = 8
 """The descriptor map's stride (1/8 resolution)."""
 

@@ -31,9 +31,9 @@ from ..io.colmap.schema import (
 )
 from ..io.colmap.verification import VerificationOptions, verify_database
 from ..io.features_file import FeaturesError, H5FeatureSource, iter_features
+from ..io.h5_reading import read_attrs
 from ..io.match_input import check_same_features, validate_match_input
 from ..io.matches_file import read_match_pairs, read_pair_matches
-from ..io.staged_h5 import read_attrs
 from ..matching.pairs import dedup_pairs, read_pairs
 from ..runtime.atomic import prepare_output, remove_stale_temporaries, temporary_path
 from ..runtime.errors import listing

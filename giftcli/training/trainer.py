@@ -27,11 +27,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..model.descriptor_models import ModelSettings, VCNNModel, build_model, describe_with_cnn
+from ..model.descriptor_models import (
+    GROUP_KIND,
+    PLAIN_KIND,
+    ModelSettings,
+    VCNNModel,
+    build_model,
+    describe_with_cnn,
+)
 from ..model.group_sampling import GIFT_GRID
 from ..model.precision import DTYPES
+from ..model.registry import PAPER_DESCRIPTOR, TRAINABLE, architecture
 from ..model.weights import (
-    ARCHITECTURES,
     BACKBONE_PREFIX,
     PATCH_BACKBONE_PREFIX,
     WeightsError,
@@ -54,7 +61,7 @@ from .triplet_loss import (
 
 logger = logging.getLogger("giftcli")
 
-STAGE_IDS = {"stage1": 1, "stage2": 2, "vcnn": 3, "distill": 4}
+STAGE_IDS = {"stage1": 1, "stage2": 2, PLAIN_KIND: 3, "distill": 4}
 
 
 def _load_patch_backbone(model, published: dict[str, torch.Tensor]) -> None:
@@ -67,7 +74,7 @@ def _load_patch_backbone(model, published: dict[str, torch.Tensor]) -> None:
 class TrainConfig:
     """Everything that defines a training run (written next to the weights)."""
 
-    model: str = "gift"
+    model: str = PAPER_DESCRIPTOR
     stage1_steps: int = 1000
     stage2_steps: int = 1000
     batch_size: int = 2
@@ -126,9 +133,9 @@ class TrainConfig:
 
     def model_settings(self) -> ModelSettings:
         """The architecture of ``model`` with this run's window settings."""
-        settings = ARCHITECTURES[self.model]
+        settings = architecture(self.model)
         if self.centre_share is not None:
-            if settings.kind != "gift":
+            if settings.kind != GROUP_KIND:
                 raise ValueError(f"{self.model} has no group embedder: --centre-share is for gift")
             settings = replace(settings, centre_share=self.centre_share)
         if self.tune_blocks:
@@ -210,8 +217,8 @@ class Trainer:
         stage2_from: Path | None = None,
         progress: bool = True,
     ) -> None:
-        if config.model not in ARCHITECTURES:
-            raise ValueError(f"unknown model {config.model!r}; choose from {sorted(ARCHITECTURES)}")
+        if config.model not in TRAINABLE:
+            raise ValueError(f"unknown model {config.model!r}; choose from {sorted(TRAINABLE)}")
         self.settings = config.model_settings()  # before the run folder: bad window settings
         if stage1_from is not None and self.settings.pretrained_backbone:
             raise ValueError("its backbone is pretrained (XFeat): it has no stage 1 to take")
@@ -465,7 +472,7 @@ class Trainer:
         cfg = self.config
         torch.manual_seed(cfg.seed)
         trained_settings = self.settings
-        if cfg.loss_on == "embedding" and self.settings.kind == "gift":
+        if cfg.loss_on == "embedding" and self.settings.kind == GROUP_KIND:
             trained_settings = replace(self.settings, centre_share=0.0, patch=None, image_share=0.0)
         model = build_model(trained_settings).to(self.device)
         published = load_xfeat_state() if self.settings.pretrained_backbone else None
@@ -477,18 +484,18 @@ class Trainer:
         scores: dict[str, float | None] = {}
         if isinstance(model, VCNNModel):
             steps = cfg.stage1_steps + cfg.stage2_steps
-            scores["vcnn"] = self._run_stage(
-                "vcnn",
+            scores[PLAIN_KIND] = self._run_stage(
+                PLAIN_KIND,
                 model,
                 model.parameters(),
                 steps,
                 self._triplet_steps(
-                    "vcnn", lambda s, r, m, _: vcnn_terms(model, s, r, m, self.device, dtype)
+                    PLAIN_KIND, lambda s, r, m, _: vcnn_terms(model, s, r, m, self.device, dtype)
                 ),
                 lambda img, kp: describe_with_cnn(model.extractor, img, kp.xy, dtype),
                 resume,
             )
-            self._finish_stage("vcnn", model)
+            self._finish_stage(PLAIN_KIND, model)
         else:
             if published is not None:
                 state, digest = published

@@ -29,6 +29,9 @@ import numpy as np
 from .schema import ColmapError
 
 ATTRS_TABLE = "gift_attributes"
+SIFT = "sift"
+"""The descriptor name that stands for COLMAP's own SIFT (provenance ``descriptor``)."""
+
 SIFT_BYTES = 128
 """Width of a COLMAP SIFT descriptor row (uint8)."""
 
@@ -117,7 +120,7 @@ def encode_descriptors(descriptor: str, descriptors: np.ndarray):
     import pycolmap
 
     desc = np.asarray(descriptors, np.float32)
-    if descriptor == "sift":
+    if descriptor == SIFT:
         data = np.clip(np.round(512.0 * desc), 0, 255).astype(np.uint8)
         return pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, data)
     data = np.ascontiguousarray(desc).view(np.uint8).reshape(len(desc), 4 * desc.shape[1])
@@ -134,7 +137,7 @@ def decode_descriptors(descriptor: str, stored) -> np.ndarray:
         ColmapError: rows of a width that ``descriptor`` cannot have (no file named).
     """
     data = np.asarray(stored.data)
-    if descriptor == "sift":
+    if descriptor == SIFT:
         if data.shape[1] != SIFT_BYTES:
             raise ColmapError(f"SIFT descriptors of {data.shape[1]} bytes, not {SIFT_BYTES}")
         desc = data.astype(np.float32) / 512.0

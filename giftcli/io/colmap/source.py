@@ -9,7 +9,7 @@ import numpy as np
 
 from ...types import Features
 from ..features_file import FeaturesError, keypoints_digest
-from .database import SIFT_BYTES, decode_descriptors, open_database, read_db_attrs
+from .database import SIFT, SIFT_BYTES, decode_descriptors, open_database, read_db_attrs
 from .schema import ColmapError, read_schema
 
 
@@ -54,7 +54,7 @@ class ColmapFeatureSource:
                     f"{found or 'empty'} database: gift reads COLMAP's SIFT "
                     f"(uint8, {SIFT_BYTES} per keypoint) and what `gift extract --colmap-db` wrote"
                 )
-            self.attrs = {"descriptor": "sift", "descriptor_dim": SIFT_BYTES}
+            self.attrs = {"descriptor": SIFT, "descriptor_dim": SIFT_BYTES}
 
     def names(self) -> list[str]:
         return sorted(self._images)
