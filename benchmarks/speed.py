@@ -10,7 +10,9 @@ by side in threads (giftcli/runtime/thread_jobs.py) and with PyTorch's InstanceN
 instead of the fused native kernel (giftcli/model/fused_norm.py), gift-xf (the same group on
 XFeat's backbone, and its upright counterpart gift-xf-s), XFeat alone (its descriptors at the
 keypoints, and its own detect + describe), OpenCV SIFT, and the machine's
-float32 matmul rate. gift-xf's and gift-xf-s's time over gift-dw's is timed apart, the
+float32 matmul rate. gift-xf and gift-xf-s are also profiled stage by stage (the stages of
+their describe step, each timed and its FLOPs counted, their rate set against the matmul
+rate). gift-xf's and gift-xf-s's time over gift-dw's is timed apart, the
 three describes in turn round by round (a single row drifts over a run on a shared
 machine). The CNN's FLOPs are counted from its layer shapes. Weights are seeded random
 ones (XFeat's are the published ones): speed does not depend on them.
@@ -43,6 +45,7 @@ from pathlib import Path
 import cv2
 import torch
 from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
 
 from giftcli.features.descriptors import XFeatDescriptor
 from giftcli.features.detectors import DoGDetector, XFeatDetector
@@ -151,6 +154,32 @@ def matmul_rates(repeats: int) -> dict[str, float]:
             seconds = timed(functools.partial(operator.matmul, *operands), repeats)[0]
             rates[name] = max(rates[name], 2.0 * n**3 / seconds / 1e9)
     return rates
+
+
+def stage_profile(model, image, keypoints, repeats: int) -> list[tuple[str, float, float]]:
+    """A GIFT model's describe step stage by stage, as :meth:`GIFTModel.describe` runs
+    them: ``(stage, median seconds, GFLOP)`` with the FLOPs counted by PyTorch's
+    FlopCounterMode (the jobs run in order for it: it counts in its own thread)."""
+    xy, sizes, angles = keypoints.xy, keypoints.sizes, keypoints.angles
+    gfeats = model.window_features(image, xy, sizes, angles)
+    stages = {
+        "group features (warps, backbone, windows)": lambda: model.window_features(
+            image, xy, sizes, angles
+        ),
+        "group CNNs (embedder)": lambda: model.embedder(gfeats),
+    }
+    if model.settings.patch is not None:
+        stages["keypoint patches"] = lambda: model.patch_part(image, xy, sizes, angles)
+    if model.settings.image_share:
+        stages["whole image at the keypoints"] = lambda: model.image_part(image, xy)
+    stages["describe, all of it"] = lambda: model.describe(image, xy, sizes, angles)
+    rows = []
+    with torch.no_grad():
+        for name, fn in stages.items():
+            with in_order(), FlopCounterMode(display=False) as counter:
+                fn()
+            rows.append((name, timed(fn, repeats)[0], counter.get_total_flops() / 1e9))
+    return rows
 
 
 def cpu_description() -> str:
@@ -309,6 +338,10 @@ def main() -> None:
         )
     }
     ratios = interleaved_ratios(describes, "gift-dw", max(3, args.repeats))
+    profiles = {
+        name: stage_profile(model, image, dog, args.repeats)
+        for name, model in (("gift-xf", on_xfeat), ("gift-xf-s", upright_xfeat))
+    }
     rates = matmul_rates(args.repeats)
     matmul = max(rates.values())
     throughput = folder_throughput(args.folder_images, args.threads) if args.folder_images else {}
@@ -326,6 +359,15 @@ def main() -> None:
     print(
         f"  float32 matmul: torch {rates['torch']:.0f} GFLOP/s, numpy {rates['numpy']:.0f} GFLOP/s"
     )
+    sift_median = rows["OpenCV SIFT detect+describe"][0]
+    for name, stages in profiles.items():
+        print(f"  {name} describe, stage by stage (median; FLOPs; rate against torch's matmul):")
+        for stage, seconds, gflop in stages:
+            rate = gflop / seconds
+            print(
+                f"    {stage:<42} {1e3 * seconds:8.1f} ms  {seconds / sift_median:5.1f}x SIFT  "
+                f"{gflop:7.2f} GFLOP  {rate:6.1f} GFLOP/s ({100 * rate / rates['torch']:.0f} %)"
+            )
     cnn_median, cnn_best = rows["CNN, gift (same-size warps batched)"]
     rate, best_rate = flops / cnn_median / 1e9, flops / cnn_best / 1e9
     ref_median = rows["CNN, naive reference (25 batch-1, NCHW)"][0]

@@ -140,7 +140,7 @@ def test_distillation_needs_a_patch_backbone(tmp_path: Path, model: str) -> None
     args = ["train", str(images), "-o", str(tmp_path / "w.pt"), "--model", model]
     result = CliRunner().invoke(cli, [*args, "--distill-steps", "5", "-q"])
     assert result.exit_code == 2
-    assert f"--distill-steps: --model {model} has no patch backbone to distil" in result.output
+    assert f"--model {model}: distillation trains a patch backbone" in result.output
     assert not (tmp_path / "w.pt").exists()
 
 
@@ -163,4 +163,4 @@ def test_distillation_trains_the_blocks_it_is_given(tmp_path: Path) -> None:
     other = ["train", str(images), "-o", str(tmp_path / "x.pt"), "--model", "gift-xf"]
     result = CliRunner().invoke(cli, [*other, *blocks, "-q"])
     assert result.exit_code == 2
-    assert "--model gift-xf: it has no patch backbone: --distill-block is for" in result.output
+    assert "--model gift-xf: it has no patch backbone" in result.output

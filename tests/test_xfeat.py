@@ -253,7 +253,7 @@ def test_train_gift_xf_tunes_a_block_beside_frozen_group_cnns(tmp_path: Path) ->
     assert f"{second}: its tuned blocks ['block_fusion'] are not tuned in this run" in result.output
     alone = CliRunner().invoke(cli, [*args, *tune, *third])  # no file to freeze
     assert alone.exit_code == 2
-    assert "--freeze-embedder: needs --tune-backbone-block and --stage2-from" in alone.output
+    assert "a frozen embedder must come from a trained one (stage2_from)" in alone.output
     stranger = tmp_path / "stranger.pt"
     torch.save({"embedder.weight": torch.zeros(3)}, stranger)
     result = CliRunner().invoke(cli, [*args, "--stage2-from", str(stranger), *third])
@@ -312,3 +312,22 @@ def test_centre_cells_equal_the_whole_maps(size: tuple[int, int]) -> None:
     r, c = full.shape[2] // 2 - 1, full.shape[3] // 2 - 1
     assert centre.shape == (3, 64, 2, 2)
     torch.testing.assert_close(centre, full[:, :, r : r + 2, c : c + 2], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["gift-xf", "gift-xf-s"])
+def test_a_model_on_xfeat_keeps_its_batchnorm_statistics_from_the_start(name):
+    """A model built for training (no train() or eval() called yet) runs XFeat's
+    BatchNorm on its running statistics, which no forward pass changes: what the group
+    CNNs are trained on is what they describe at inference."""
+    model = build_model(architecture(name))
+    backbones = [model.extractor] + ([model.patch_extractor] if model.patch_extractor else [])
+    for backbone in backbones:
+        backbone.net.load_state_dict(load_xfeat_state()[0])
+        before = {k: v.clone() for k, v in backbone.net.state_dict().items() if "running" in k}
+        assert before and not backbone.net.training
+        batch = torch.randn(2, 3, 64, 64)
+        first = backbone(batch)
+        model.embedder.train()  # what stage 2 calls
+        assert torch.equal(backbone(batch), first)
+        after = {k: v for k, v in backbone.net.state_dict().items() if "running" in k}
+        assert all(torch.equal(before[k], after[k]) for k in before)

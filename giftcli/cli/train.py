@@ -17,6 +17,17 @@ from .options import device_option, precision_option, quiet_option
 from .policy import fail, logger, setup_logging, usage_error
 
 
+def _window_sizes(value: str) -> tuple[float, ...]:
+    """``--window-sizes``: two or more increasing positive sizes, comma-separated."""
+    try:
+        sizes = tuple(float(v) for v in value.split(","))
+    except ValueError:
+        fail(f"--window-sizes: {value!r} is not a comma-separated list of numbers")
+    if len(sizes) < 2 or min(sizes) <= 0 or list(sizes) != sorted(sizes):
+        fail(f"--window-sizes: {value!r} needs 2+ increasing positive sizes")
+    return sizes
+
+
 @click.command()
 @click.argument("image_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option(
@@ -271,7 +282,8 @@ def train(
     from ..model.precision import resolve_precision
     from ..runtime.devices import resolve_device
     from ..training.samples import SampleConfig
-    from ..training.trainer import TrainConfig, Trainer
+    from ..training.train_config import TrainConfig
+    from ..training.trainer import Trainer
 
     setup_logging(quiet)
     names = list_images(image_dir, image_list)
@@ -280,14 +292,7 @@ def train(
         names = [n for n in names if n not in excluded]
     if len(names) < 2:
         fail(f"{image_dir}: training needs at least 2 images, found {len(names)}")
-    sizes = DOG_SIZES
-    if window_sizes is not None:
-        try:
-            sizes = tuple(float(v) for v in window_sizes.split(","))
-        except ValueError:
-            fail(f"--window-sizes: {window_sizes!r} is not a comma-separated list of numbers")
-        if len(sizes) < 2 or min(sizes) <= 0 or list(sizes) != sorted(sizes):
-            fail(f"--window-sizes: {window_sizes!r} needs 2+ increasing positive sizes")
+    sizes = DOG_SIZES if window_sizes is None else _window_sizes(window_sizes)
     config = TrainConfig(
         model=model,
         stage1_steps=stage1_steps,
@@ -322,15 +327,9 @@ def train(
         ),
     )
     try:
-        settings = config.model_settings()
-    except ValueError as e:  # window or backbone options the model does not have
+        config.checked_settings(stage1_from, stage2_from)
+    except ValueError as e:  # options the model does not have, or files it cannot use
         usage_error(f"--model {model}: {e}")
-    if stage1_from is not None and settings.pretrained_backbone:
-        usage_error(f"--model {model}: its backbone is pretrained: --stage1-from does not apply")
-    if freeze_embedder and not (tune_blocks and stage2_from):
-        usage_error("--freeze-embedder: needs --tune-backbone-block and --stage2-from")
-    if distill_steps and not (settings.patch is not None and settings.patch.blocks):
-        usage_error(f"--distill-steps: --model {model} has no patch backbone to distil")
     trainer = Trainer(
         config,
         [image_dir / n for n in names],

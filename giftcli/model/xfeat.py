@@ -276,6 +276,7 @@ class XFeatBackbone(nn.Module):
     def __init__(self) -> None:
         super().__init__()
         self.net = XFeatNet()
+        self.net.eval()  # as train() keeps it: from the start, not only once train() is called
 
     def train(self, mode: bool = True) -> XFeatBackbone:
         """The network's BatchNorm keeps its running statistics in training mode too."""
