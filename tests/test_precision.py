@@ -56,7 +56,20 @@ def pair():
     return images, [detector.detect(im) for im in images]
 
 
-@pytest.mark.parametrize("name", ["gift-dw", "gift", "gift-r", "vcnn"])
+EMULATED_BF16 = [] if cpu_has_native_bf16() else [pytest.mark.slow]
+"""Where bf16 is emulated (no AVX-512-BF16 or AMX) the larger groups take minutes: they
+run with ``make test-slow``, ``gift`` and ``vcnn`` in every run."""
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param("gift-dw", marks=EMULATED_BF16),
+        "gift",
+        pytest.param("gift-r", marks=EMULATED_BF16),
+        "vcnn",
+    ],
+)
 def test_bf16_descriptors_agree_with_fp32(name, pair):
     images, keypoints = pair
     described = {

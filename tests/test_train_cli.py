@@ -17,6 +17,7 @@ from click.testing import CliRunner
 from conftest import make_texture, torch_threads
 
 from giftcli.cli import cli
+from giftcli.model.precision import cpu_has_native_bf16
 from giftcli.model.weights import load_model, sha256_file
 
 WINDOW_ARGS = ["--window-reference-size", "2.5", "--window-sizes", "2,20"]
@@ -140,7 +141,14 @@ def threads(request):
 
 
 @pytest.mark.parametrize(
-    ("precision", "threads"), [("fp32", 1), ("bf16", 1), ("fp32", 2)], indirect=["threads"]
+    ("precision", "threads"),
+    [
+        ("fp32", 1),
+        # emulated bf16 (no AVX-512-BF16 or AMX) takes minutes: then in `make test-slow`
+        pytest.param("bf16", 1, marks=[] if cpu_has_native_bf16() else [pytest.mark.slow]),
+        ("fp32", 2),
+    ],
+    indirect=["threads"],
 )
 def test_train_killed_and_resumed_gives_the_same_weights(
     train_images, tmp_path, precision, threads
