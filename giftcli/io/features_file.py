@@ -27,7 +27,7 @@ import numpy as np
 
 from ..runtime.errors import GiftError
 from ..types import Features
-from .h5_reading import list_h5_names, open_h5, read_attrs
+from .h5_reading import gift_written, list_h5_names, open_h5, read_attrs
 from .staged_h5 import StagedH5Writer
 
 DATASETS = ("keypoints", "descriptors", "scores", "image_size")
@@ -50,11 +50,6 @@ def keypoints_digest(keypoints: np.ndarray) -> str:
     of the features it was matched from."""
     data = np.ascontiguousarray(keypoints, np.float32)
     return hashlib.sha1(data.tobytes()).hexdigest()[:16]
-
-
-def gift_written(attrs: dict) -> bool:
-    """Whether a file's root attributes say gift wrote it."""
-    return "gift_version" in attrs
 
 
 def _group_shape(path: Path, f: h5py.File, name: str) -> tuple[int, int]:
@@ -182,7 +177,7 @@ class H5FeatureSource:
     def digests(self, names: list[str]) -> dict[str, str]:
         """:func:`keypoints_digest` of each of ``names``."""
         with open_h5(self.path) as f:
-            return {n: keypoints_digest(f[n]["keypoints"][()].astype(np.float32)) for n in names}
+            return {n: keypoints_digest(f[n]["keypoints"][()]) for n in names}
 
     def read(self, name: str) -> Features:
         return read_features(self.path, name)

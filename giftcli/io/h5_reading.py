@@ -70,3 +70,8 @@ def _plain(v):
     if isinstance(v, np.generic):
         return v.item()
     return v
+
+
+def gift_written(attrs: dict) -> bool:
+    """Whether a file's root attributes say gift wrote it (a ``gift_version``)."""
+    return "gift_version" in attrs

@@ -17,7 +17,6 @@ keypoint of the first image, each -1 or a keypoint of the second, finite scores.
 
 from __future__ import annotations
 
-import logging
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -30,8 +29,6 @@ from ..types import Pair
 from .features_file import NotInFileError, keypoints_digest
 from .h5_reading import open_h5
 from .staged_h5 import StagedH5Writer
-
-logger = logging.getLogger("giftcli")
 
 DIGESTS = "keypoints_sha1"
 """The dataset of a pair that records its images' keypoints (see module doc)."""
@@ -257,7 +254,8 @@ class H5MatchSink:
         if self.digests is None:
             return True
         stored = self._done[key]
-        if stored is not None and [v.decode() for v in stored] == [self.digests[n] for n in pair]:
+        now = [self.digests[n] for n in pair]
+        if stored is not None and [v.decode(errors="replace") for v in stored] == now:
             return True
         self.stale.add(key)
         return False

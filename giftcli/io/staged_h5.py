@@ -37,7 +37,7 @@ from ..runtime.atomic import (
 )
 from ..runtime.errors import GiftError
 from ..runtime.output_lock import OutputLock
-from .h5_reading import H5FileError, list_h5_names, open_h5, read_attrs
+from .h5_reading import H5FileError, gift_written, list_h5_names, open_h5, read_attrs
 
 logger = logging.getLogger("giftcli")
 
@@ -191,7 +191,7 @@ class StagedH5Writer:
         the same value (any gift version): a file that another tool wrote (hloc's, without
         ``gift_version``) cannot be checked to agree."""
         again = "pass --overwrite or choose another output"
-        if "gift_version" in self.attrs and "gift_version" not in existing:
+        if gift_written(self.attrs) and not gift_written(existing):
             raise OutputMismatchError(
                 f"{where}: not written by gift (no gift_version attribute), so what it "
                 f"holds cannot be checked against this run; {again}"

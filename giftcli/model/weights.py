@@ -34,7 +34,7 @@ from ..runtime.atomic import atomic_write_bytes, atomic_write_text
 from ..runtime.errors import GiftError
 from ..runtime.settings_diff import changed_settings
 from .descriptor_models import GROUP_KIND, GIFTModel, ModelSettings, VCNNModel, build_model
-from .registry import TRAINABLE, descriptor_spec
+from .registry import REGISTRY
 from .xfeat import XFEAT, XFeatNet
 
 XFEAT_HINT = (
@@ -219,12 +219,10 @@ def load_model(
         WeightsError: unknown name, missing file, sha256 or state-dict mismatch.
     """
     directory = directory or weights_dir()
-    try:
-        spec = descriptor_spec(name)
-    except ValueError:
-        spec = None
+    spec = REGISTRY.get(name)
     if spec is None or spec.architecture is None:
-        raise WeightsError(f"unknown model {name!r}; choose from {sorted(TRAINABLE)}")
+        learned = sorted(n for n, s in REGISTRY.items() if s.architecture is not None)
+        raise WeightsError(f"unknown model {name!r}; choose from {learned}")
     stored = spec.weights
     path, entry, digest = verified_file(stored, directory, _train_hint(stored))
     settings = ModelSettings.from_dict(entry["settings"])
