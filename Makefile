@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install colmap test test-slow lint format demo bench data train clean
+.PHONY: install colmap test test-slow lint format demo pictures bench data train clean
 
 install: $(STAMP)
 
@@ -42,6 +42,19 @@ format: install
 
 demo: install
 	$(BIN)/python benchmarks/demo.py
+
+# The pictures of docs/img: gift viz of the default and SIFT on a real pair of OpenCV's
+# sample photos (opencv-doc, unpacked into data/opencv, never into data/wallpapers: those
+# photos are never trained on), upright and rolled, and the sweeps of every descriptor.
+OPENCV_DATA := data/opencv/usr/share/doc/opencv-doc/examples/data
+pictures: install data data/debs/opencv-doc.unpacked
+	$(BIN)/python benchmarks/pictures.py --opencv-data $(OPENCV_DATA)
+
+data/debs/opencv-doc.unpacked:
+	mkdir -p data/debs data/opencv
+	cd data/debs && { apt-get download opencv-doc || { apt-get update -qq && apt-get download opencv-doc; }; }
+	dpkg -x "$$(ls data/debs/opencv-doc_*.deb | head -1)" data/opencv
+	touch $@
 
 # The real-photo benchmark needs the Strecha MVS sequences: STRECHA=PATH names their
 # Benchmarking_Camera_Calibration_2008 folder (benchmarks/strecha.py says where to get it).

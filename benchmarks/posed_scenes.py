@@ -39,7 +39,8 @@ import cv2
 import numpy as np
 
 from giftcli import __version__
-from giftcli.cli.options import device_option, precision_option, weights_option
+from giftcli.cli.network_options import precision_option
+from giftcli.cli.options import device_option, weights_option
 from giftcli.cli.policy import fail, setup_logging
 from giftcli.evaluation.ground_truth import PosedImage, pinhole
 from giftcli.evaluation.plane_scenes import (

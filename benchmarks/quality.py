@@ -23,7 +23,8 @@ from pathlib import Path
 import click
 
 from giftcli import __version__
-from giftcli.cli.options import device_option, precision_option, weights_option
+from giftcli.cli.network_options import precision_option
+from giftcli.cli.options import device_option, weights_option
 from giftcli.cli.policy import fail, setup_logging
 from giftcli.data.homography_pairs import load_pairs, write_synthetic_set
 from giftcli.data.synthetic_views import SPLITS, SYNTHETIC_SIZE, crop_to_size

@@ -43,7 +43,8 @@ from pathlib import Path
 import click
 import numpy as np
 
-from giftcli.cli.options import colmap_logging, device_option, precision_option, weights_option
+from giftcli.cli.network_options import precision_option
+from giftcli.cli.options import colmap_logging, device_option, weights_option
 from giftcli.cli.policy import fail, setup_logging
 from giftcli.evaluation.ground_truth import (
     GroundTruthError,

@@ -13,57 +13,60 @@ what it wrote (docs/usage.md, "Using the Python API")::
 
 ``PRESETS`` names the common extraction settings (``PRESETS[DEFAULT_PRESET]``,
 ``"gift-xf-dog-4k"``, is ``gift extract``'s default). Importing gift sets its CPU runtime defaults
-(:mod:`giftcli.runtime.cpu_defaults`) where the environment does not, before torch loads.
+(:mod:`giftcli.runtime.cpu_defaults`) where the environment does not, before torch loads;
+the names above are imported on first use.
 """
 
 __version__ = "0.1.0"
 __program__ = "gift"  # the command, and the name of its cache folder
 
+import importlib
+
 from .runtime.cpu_defaults import apply_cpu_runtime_defaults
 
 apply_cpu_runtime_defaults()
 
-from .dispatch import extract, match
-from .evaluation.pose_eval import PoseEvalConfig, PoseEvalReport, evaluate_poses
-from .features.descriptors import load_descriptor
-from .features.detectors import DETECTORS, make_detector
-from .features.extraction import ExtractReport
-from .features.presets import DEFAULT_PRESET, PRESETS, ExtractSettings
-from .io.features_file import read_features
-from .io.images import read_image
-from .io.matches_file import read_matches
-from .matching.match_pairs import MatchReport
-from .matching.mutual_nn import MatchConfig
-from .matching.pairs import make_pairs
-from .model.registry import DESCRIPTORS
-from .sfm.colmap_import import ImportReport, import_colmap
-from .sfm.reconstruction import ReconstructionReport, reconstruct
-from .types import Features, Keypoints
+_API = {
+    "DEFAULT_PRESET": "features.presets",
+    "DESCRIPTORS": "model.registry",
+    "DETECTORS": "features.detectors",
+    "PRESETS": "features.presets",
+    "ExtractReport": "features.extraction",
+    "ExtractSettings": "features.presets",
+    "Features": "types",
+    "ImportReport": "sfm.colmap_import",
+    "Keypoints": "types",
+    "MatchConfig": "matching.mutual_nn",
+    "MatchReport": "matching.match_pairs",
+    "PoseEvalConfig": "evaluation.pose_eval",
+    "PoseEvalReport": "evaluation.pose_eval",
+    "ReconstructionReport": "sfm.reconstruction",
+    "evaluate_poses": "evaluation.pose_eval",
+    "extract": "dispatch",
+    "import_colmap": "sfm.colmap_import",
+    "load_descriptor": "features.descriptors",
+    "make_detector": "features.detectors",
+    "make_pairs": "matching.pairs",
+    "match": "dispatch",
+    "read_features": "io.features_file",
+    "read_image": "io.images",
+    "read_matches": "io.matches_file",
+    "reconstruct": "sfm.reconstruction",
+}
+"""The public API, by the module that defines each name: imported on first use, so
+that ``import giftcli`` (and ``gift --help``) does not load torch."""
 
-__all__ = [
-    "DEFAULT_PRESET",
-    "DESCRIPTORS",
-    "DETECTORS",
-    "PRESETS",
-    "ExtractReport",
-    "ExtractSettings",
-    "Features",
-    "ImportReport",
-    "Keypoints",
-    "MatchConfig",
-    "MatchReport",
-    "PoseEvalConfig",
-    "PoseEvalReport",
-    "ReconstructionReport",
-    "evaluate_poses",
-    "extract",
-    "import_colmap",
-    "load_descriptor",
-    "make_detector",
-    "make_pairs",
-    "match",
-    "read_features",
-    "read_image",
-    "read_matches",
-    "reconstruct",
-]
+__all__ = sorted(_API)
+
+
+def __getattr__(name: str) -> object:
+    module = _API.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_API})

@@ -32,8 +32,8 @@ def image_dir(tmp_path: Path) -> Path:
 def synthetic_set(tmp_path: Path, image_dir: Path) -> Path:
     out = tmp_path / "set"
     result = run(
-        "bench", "make-synthetic", image_dir, "-o", out, "--split", "illum", "--split", "er",
-        "--num-pairs", "2", "--size", "160x120", "-q",
+        "bench", "make-synthetic", image_dir, "--output-dir", out, "--split", "illum",
+        "--split", "er", "--num-pairs", "2", "--size", "160x120", "-q",
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     return out
@@ -125,29 +125,35 @@ def test_dense_mode_uses_grid_keypoints(tmp_path: Path) -> None:
 
 def test_make_synthetic_from_pairs(synthetic_set: Path, tmp_path: Path) -> None:
     out = tmp_path / "es-of-set"
-    result = run("bench", "make-synthetic", synthetic_set / "illum", "-o", out, "--from-pairs",
-                 "--split", "es", "-q")  # fmt: skip
+    result = run("bench", "make-synthetic", synthetic_set / "illum", "--output-dir", out,
+                 "--from-pairs", "--split", "es", "-q")  # fmt: skip
     assert result.exit_code == 0, result.output
     assert [p.name for p in load_pairs(out)] == ["es/0000/1-2", "es/0001/1-2"]
-    result = run("bench", "make-synthetic", synthetic_set / "illum", "-o", out, "--from-pairs",
-                 "--split", "es", "-q")  # fmt: skip
+    result = run("bench", "make-synthetic", synthetic_set / "illum", "--output-dir", out,
+                 "--from-pairs", "--split", "es", "-q")  # fmt: skip
     assert result.exit_code == 1 and "already exists" in result.output
 
 
 def test_make_synthetic_bad_input(tmp_path: Path) -> None:
     (tmp_path / "none").mkdir()
-    result = run("bench", "make-synthetic", tmp_path / "none", "-o", tmp_path / "out")
+    result = run("bench", "make-synthetic", tmp_path / "none", "--output-dir", tmp_path / "out")
     assert result.exit_code == 1 and "no images found" in result.output
     result = run(
-        "bench", "make-synthetic", tmp_path / "none", "-o", tmp_path / "o", "--size", "big"
+        "bench",
+        "make-synthetic",
+        tmp_path / "none",
+        "--output-dir",
+        tmp_path / "o",
+        "--size",
+        "big",
     )
     assert result.exit_code == 2 and "expected WxH" in result.output
 
 
 def test_sweep_writes_csv_and_plot(image_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "sweeps"
-    result = run("bench", "sweep", image_dir, "-o", out, "--descriptor", "sift", "--num-images",
-                 "2", "--rotations", "0,90", "--scales", "1,2", "-q")  # fmt: skip
+    result = run("bench", "sweep", image_dir, "--output-dir", out, "--descriptor", "sift",
+                 "--num-images", "2", "--rotations", "0,90", "--scales", "1,2", "-q")  # fmt: skip
     assert result.exit_code == 0, result.output
     assert "| rotation | pairs | sift |" in result.output and "| 0 | 2 | 100.0 |" in result.output
     rows = list(csv.DictReader((out / "sweep_rotation.csv").open()))
@@ -155,5 +161,5 @@ def test_sweep_writes_csv_and_plot(image_dir: Path, tmp_path: Path) -> None:
     assert float(rows[0]["pck@5"]) == 1.0 and rows[0]["pairs"] == "2"
     for kind in ("rotation", "scale"):
         assert (out / f"sweep_{kind}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    result = run("bench", "sweep", image_dir, "-o", out, "--scales", "0,1")
+    result = run("bench", "sweep", image_dir, "--output-dir", out, "--scales", "0,1")
     assert result.exit_code == 2 and "must be positive" in result.output

@@ -140,15 +140,15 @@ def test_local_cluster_extracts_and_matches_as_one_machine(
 ):
     weights = ["--weights", random_weights_dir]
     one, two = tmp_path / "one", tmp_path / "two"
-    gift("extract", collection, "--colmap-db", one / "db.db", *weights, *SETTINGS, "-q")
-    gift("match", reference, "-o", one / "matches.h5", "--colmap-db", one / "db.db", "-q")
+    gift("extract", collection, "--database", one / "db.db", *weights, *SETTINGS, "-q")
+    gift("match", reference, "-o", one / "matches.h5", "--database", one / "db.db", "-q")
     gift(
-        "extract", collection, "-o", two / "features.h5", "--colmap-db", two / "db.db",
+        "extract", collection, "-o", two / "features.h5", "--database", two / "db.db",
         *weights, *SETTINGS, "-q", "--cluster", "local:2", "--shard-size", 3,
     )  # fmt: skip
     assert h5_contents(two / "features.h5") == h5_contents(reference)  # (1 thread in both)
     gift(
-        "match", two / "features.h5", "-o", two / "matches.h5", "--colmap-db", two / "db.db",
+        "match", two / "features.h5", "-o", two / "matches.h5", "--database", two / "db.db",
         "-q", "--cluster", "local:2", "--shard-size", 7,
     )  # fmt: skip
     assert len(list_h5_names(one / "matches.h5")) == 45
@@ -383,7 +383,7 @@ def test_a_cluster_that_is_not_local_n_or_an_address_is_a_usage_error(value, tmp
 
 
 def test_cluster_errors_are_one_line(monkeypatch, scene_matches, tmp_path):
-    result = CliRunner().invoke(cli, ["match", "--colmap-db", "x.db", "--cluster", "local:2"])
+    result = CliRunner().invoke(cli, ["match", "--database", "x.db", "--cluster", "local:2"])
     assert result.exit_code == 2 and "give FEATURES" in result.output
     monkeypatch.setitem(sys.modules, "distributed", None)  # not installed
     with (

@@ -153,7 +153,7 @@ def extract_into(sink, image_dir, descriptor):
 
 
 def extract_in_schema(database, images, descriptor, schema):
-    """``gift extract --colmap-db DATABASE --colmap-schema SCHEMA`` (300 DoG keypoints)."""
+    """``gift extract --database DATABASE --colmap-schema SCHEMA`` (300 DoG keypoints)."""
     attrs = provenance(make_detector("dog", max_keypoints=300), descriptor, None)
     with schema_kept(database, schema) as kept:
         return extract_into(
@@ -281,7 +281,7 @@ def test_intrinsics_file_comments_and_bad_text(tmp_path):
 
 
 def test_a_second_output_gets_only_what_it_lacks(posed_scene, tmp_path):
-    """``extract -o f.h5 --colmap-db d.db`` after ``-o f.h5``: the images go into the new
+    """``extract -o f.h5 --database d.db`` after ``-o f.h5``: the images go into the new
     database and the features file, which has them all, is left as it was."""
     from giftcli import ExtractSettings, extract
 

@@ -162,7 +162,7 @@ def test_gift_matches_and_reconstructs_a_colmap3_feature_extractor_database(colm
     assert {dim for _, dim in shapes.values()} == {128} and min(n for n, _ in shapes.values()) > 500
     assert has_only_colmap3_tables(database)
 
-    result = gift("match", "--colmap-db", database, "--colmap-schema", 3)
+    result = gift("match", "--database", database, "--colmap-schema", 3)
     assert "matched 28 pair(s)" in result.output
     assert has_only_colmap3_tables(database)  # still COLMAP 3.8's database
     assert read_schema(database).user_version == SCHEMA3_USER_VERSION
@@ -195,12 +195,12 @@ def test_a_database_keeps_its_schema_or_is_refused_naming_both(
     assert "rigs" in database_tables(db4) and "prior_qw" not in database_tables(db4)["images"]
     before = db3.read_bytes(), db4.read_bytes()
 
-    result = gift("match", "--colmap-db", db4, "--colmap-schema", 3, ok=False)
+    result = gift("match", "--database", db4, "--colmap-schema", 3, ok=False)
     assert result.output == (
         f"Error: {db4}: the database is schema 4 (pycolmap 4.x tables; user_version 4020100 = "
         "COLMAP 4.2.1), not the schema 3 chosen (--colmap-schema 3); choose 4 to work on it\n"
     )
-    result = gift("extract", posed_scene / "images", "--colmap-db", db3, "--colmap-schema", 4,
+    result = gift("extract", posed_scene / "images", "--database", db3, "--colmap-schema", 4,
                   "--descriptor", "sift", ok=False)  # fmt: skip
     assert result.output.startswith(f"Error: {db3}: the database is schema 3 (COLMAP 3.x tables")
     assert "user_version 3800 = COLMAP 3.8), not the schema 4 chosen" in result.output
@@ -211,11 +211,11 @@ def test_a_database_keeps_its_schema_or_is_refused_naming_both(
     shutil.copy(db3, foreign)
     with contextlib.closing(sqlite3.connect(foreign)) as con, con:
         con.execute("DROP TABLE gift_attributes")
-    result = gift("match", "--colmap-db", foreign, ok=False)
+    result = gift("match", "--database", foreign, ok=False)
     assert result.output == (
         f"Error: {foreign}: no descriptors gift can match in this schema 3 (COLMAP 3.x tables; "
         "user_version 3800 = COLMAP 3.8) database: gift reads COLMAP's SIFT (uint8, 128 per "
-        "keypoint) and what `gift extract --colmap-db` wrote\n"
+        "keypoint) and what `gift extract --database` wrote\n"
     )
     assert has_only_colmap3_tables(foreign)  # pycolmap's upgrade undone, although it failed
     with pytest.raises(ColmapError, match="unknown schema 5"):

@@ -344,7 +344,7 @@ def ctrl_c_in_a_c_call(message: str) -> SystemError:
 def test_an_unfinished_overwrite_keeps_the_old_outputs(tmp_path, monkeypatch, fault):
     root = images(tmp_path / "images", 5)
     out, db = tmp_path / "feats.h5", tmp_path / "db.db"
-    assert gift("extract", root, "-o", out, "--colmap-db", db, *SIFT).exit_code == 0
+    assert gift("extract", root, "-o", out, "--database", db, *SIFT).exit_code == 0
     before_h5, before_db = out.read_bytes(), db.read_bytes()
     describe, calls = SIFTDescriptor.describe, []
 
@@ -355,7 +355,7 @@ def test_an_unfinished_overwrite_keeps_the_old_outputs(tmp_path, monkeypatch, fa
         return describe(self, image, keypoints)
 
     monkeypatch.setattr(SIFTDescriptor, "describe", faulty)
-    args = ["extract", root, "-o", out, "--colmap-db", db, *SIFT, "--max-keypoints", "10"]
+    args = ["extract", root, "-o", out, "--database", db, *SIFT, "--max-keypoints", "10"]
     result = gift(*args, "--overwrite")
     if fault is not RuntimeError:
         assert error_line(result, 130) == INTERRUPTED
@@ -381,7 +381,7 @@ def test_an_unfinished_overwrite_keeps_the_old_outputs(tmp_path, monkeypatch, fa
 def test_a_failed_match_does_not_verify_and_a_rerun_does(tmp_path, posed_scene, monkeypatch):
     db = tmp_path / "db.db"
     args = ("--descriptor", "sift", "--max-keypoints", "300", "-q")
-    assert gift("extract", posed_scene / "images", "--colmap-db", db, *args).exit_code == 0
+    assert gift("extract", posed_scene / "images", "--database", db, *args).exit_code == 0
     verified, match, calls = [], match_features.mutual_nn_match, []
     real_verify = colmap_sinks.verify_database
     monkeypatch.setattr(colmap_sinks, "verify_database", lambda *a: verified.append(a))
@@ -393,14 +393,14 @@ def test_a_failed_match_does_not_verify_and_a_rerun_does(tmp_path, posed_scene, 
         return match(*args, **kwargs)
 
     monkeypatch.setattr(match_features, "mutual_nn_match", faulty)
-    result = gift("match", "--colmap-db", db, "-q")
+    result = gift("match", "--database", db, "-q")
     assert isinstance(result.exception, RuntimeError) and verified == []
     assert f"{db}: 2 more pair(s) matched and saved, not yet verified" in result.stderr
     with pycolmap.Database.open(str(db)) as database:
         assert database.num_matched_image_pairs() == 2
     monkeypatch.setattr(match_features, "mutual_nn_match", match)
     monkeypatch.setattr(colmap_sinks, "verify_database", real_verify)
-    result = gift("match", "--colmap-db", db)
+    result = gift("match", "--database", db)
     assert result.exit_code == 0 and "skipped 2 already done" in result.stderr
     with pycolmap.Database.open(str(db)) as database:
         assert database.num_matched_image_pairs() == 10
@@ -463,7 +463,7 @@ def test_outputs_under_a_file_fail_in_one_line(tmp_path, scene_matches):
     message = f"cannot make the folder {bad}: {tmp_path / 'notes'} is a file"
     for args in [
         ("extract", root, "-o", bad / "f.h5", *SIFT),
-        ("extract", root, "--colmap-db", bad / "d.db", *SIFT),
+        ("extract", root, "--database", bad / "d.db", *SIFT),
         ("pairs", features, "-o", bad / "p.txt"),
         ("match", features, "-o", bad / "m.h5", "-q"),
         ("import-colmap", features, matches, "--database", bad / "d.db", "-q"),
@@ -506,7 +506,7 @@ def test_a_read_only_folder_fails_in_one_line(tmp_path):
         base.chmod(0o755)
         locked = base / "locked"
         locked.mkdir(mode=0o555)
-        for args in [("-o", locked / "f.h5"), ("--colmap-db", locked / "d.db")]:
+        for args in [("-o", locked / "f.h5"), ("--database", locked / "d.db")]:
             code, stderr = gift_unprivileged("extract", root, *args, *SIFT)
             assert code == 1, stderr
             assert stderr.splitlines()[-1] == (
@@ -537,9 +537,9 @@ def test_device_cuda_without_a_gpu_fails_in_one_line(tmp_path, monkeypatch, scen
     for args in [
         ("extract", root, "-o", out / "f.h5", *SIFT),
         ("match", features, "-o", out / "m.h5", "-q"),
-        ("pose-eval", features.parent, "-o", out / "pose", "--features", features, "-q"),
+        ("pose-eval", features.parent, "--output-dir", out / "pose", "--features", features, "-q"),
         ("bench", "pck", Path(__file__).parent / "data", "--json", out / "b.json", "-q"),
-        ("bench", "sweep", root, "-o", out / "sweep", "-q"),
+        ("bench", "sweep", root, "--output-dir", out / "sweep", "-q"),
         ("train", root, "-o", out / "w.pt", "--run-dir", out / "run", "-q"),
     ]:
         line = error_line(gift(*args, "--device", "cuda"))
@@ -551,12 +551,13 @@ def test_missing_output_folders_are_created_by_every_command(tmp_path, posed_sce
     features, matches = scene_matches
     scene, new = posed_scene / "images", tmp_path / "new"
     steps = [
-        ("extract", scene, "-o", new / "a/f.h5", "--colmap-db", new / "b/d.db", *SIFT),
+        ("extract", scene, "-o", new / "a/f.h5", "--database", new / "b/d.db", *SIFT),
         ("pairs", features, "-o", new / "c/p.txt"),
         ("match", features, "--pairs", new / "c/p.txt", "-o", new / "d/m.h5", "-q"),
         ("import-colmap", features, matches, "--database", new / "e/d.db", "--single-camera",
          "-q"),
-        ("reconstruct", new / "e/d.db", "--image-dir", scene, "-o", new / "f/model", "-q"),
+        ("reconstruct", "--database", new / "e/d.db", "--image-dir", scene, "--output-dir",
+         new / "f/model", "-q"),
         ("viz", "keypoints", scene, features, "view00.png", "-o", new / "g/k.png"),
     ]  # fmt: skip
     for args in steps:
@@ -637,9 +638,14 @@ def test_temporaries_of_killed_runs_are_removed_by_the_next(tmp_path, posed_scen
     assert gift(*args).exit_code == 0
     assert litter(db) == [f"db.db.tmp-{alive}"]
     scene = posed_scene / "images"
-    assert gift("reconstruct", db, "--image-dir", scene, "-o", model, "-q").exit_code == 0
+    assert (
+        gift(
+            "reconstruct", "--database", db, "--image-dir", scene, "--output-dir", model, "-q"
+        ).exit_code
+        == 0
+    )
     assert litter(model) == []
-    assert gift("extract", scene, "-o", out, "--colmap-db", db2, *SIFT).exit_code == 0
+    assert gift("extract", scene, "-o", out, "--database", db2, *SIFT).exit_code == 0
     assert litter(out) == [] and litter(db2) == []
 
 

@@ -320,13 +320,13 @@ def test_pairs_files_are_checked(made, tmp_path):
 
 def test_a_colmap_database_with_bad_keypoints_is_refused(made, tmp_path):
     db = tmp_path / "x.db"
-    assert gift("extract", made / "images", "--colmap-db", db, *SIFT).exit_code == 0
+    assert gift("extract", made / "images", "--database", db, *SIFT).exit_code == 0
     with sqlite3.connect(db) as con:
         rows, cols, blob = con.execute("SELECT rows, cols, data FROM keypoints").fetchone()
         points = np.frombuffer(blob, np.float32).reshape(rows, cols).copy()
         points[0, 0] = np.nan
         con.execute("UPDATE keypoints SET data = ? WHERE image_id = 1", (points.tobytes(),))
-    result = gift("match", "--colmap-db", db, "-q")
+    result = gift("match", "--database", db, "-q")
     refused(result, f"{db}: image 00.png: keypoints hold 1 value(s) that are NaN")
 
 

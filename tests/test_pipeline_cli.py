@@ -22,8 +22,9 @@ from giftcli.io.h5_reading import read_attrs
 from giftcli.io.matches_file import read_matches
 
 COMMANDS = [
-    "extract", "pairs", "match", "import-colmap", "reconstruct", "pose-eval", "viz", "train",
-    "bench",
+    "extract", "pairs", "match", "import-colmap", "reconstruct", "info", "viz", "pose-eval",
+    "bench", "train", "viz matches", "viz keypoints", "bench pck", "bench make-synthetic",
+    "bench sweep",
 ]  # fmt: skip
 PAIR_SET = Path(__file__).parent / "data"  # one pair folder: rot90
 
@@ -40,12 +41,18 @@ def gift(*args: str, ok: bool = True, usage: bool = False):
     return result
 
 
+def find_command(command: str) -> click.Command:
+    """The command ``gift COMMAND`` runs (``bench pck``: a subcommand)."""
+    cmd: click.Command = cli
+    for name in command.split():
+        cmd = cmd.get_command(click.Context(cmd), name)
+    return cmd
+
+
 def documented_default(command: str, option: str) -> str:
     """The default that ``gift COMMAND --help`` prints for ``option`` (``bench pck``: a
     subcommand), as ``[default: X]`` or ``(default: X)``."""
-    cmd: click.Command = cli
-    for name in command.split():
-        cmd = cmd.commands[name]
+    cmd = find_command(command)
     param = next(p for p in cmd.params if option in p.opts)
     record = param.get_help_record(click.Context(cmd))
     found = re.search(r"default: ([^\];)]+)", record[1])
@@ -55,10 +62,27 @@ def documented_default(command: str, option: str) -> str:
 
 @pytest.mark.parametrize("command", COMMANDS)
 def test_help(command):
-    text = gift(command, "--help").output
+    """Every option of every command is in its help, with a help text; old spellings
+    (hidden aliases) are not."""
+    text = gift(*command.split(), "--help").output
     assert "Usage: gift " + command in text
-    for param in cli.commands[command].params:  # every option is documented
-        assert not isinstance(param, click.Option) or param.opts[-1] in text, param.opts
+    options = [p for p in find_command(command).params if isinstance(p, click.Option)]
+    for param in options:
+        if param.hidden:
+            assert all(f"{opt} " not in text for opt in param.opts), param.opts
+        else:
+            assert param.opts[-1] in text, param.opts
+            assert param.help, f"gift {command} {param.opts[-1]}: no help text"
+
+
+def test_command_list_is_the_commands():
+    """``gift --help`` lists each command once, with the summary its own help starts with."""
+    text = gift("--help").output
+    assert set(COMMANDS) >= set(cli.list_commands(click.Context(cli)))
+    for name in cli.list_commands(click.Context(cli)):
+        command = find_command(name)
+        assert f"  {name} " in text
+        assert command.help.startswith(command.short_help), name
 
 
 def test_every_default_is_the_presets_default():
@@ -116,7 +140,7 @@ def test_from_images_to_a_model_and_pose_errors(posed_scene, tmp_path):
     gift("extract", images, "-o", feats, "--descriptor", "sift", "--max-keypoints", "600", "-q")
     gift("pairs", feats, "-o", pairs, "--sequential", "2")
     assert len(pairs.read_text().splitlines()) == 4 + 3
-    gift("match", feats, "--pairs", pairs, "-o", matches, "--descriptor", "sift", "-q")
+    gift("match", feats, "--pairs", pairs, "-o", matches, "--expect-descriptor", "sift", "-q")
     idx, _ = read_matches(matches, "view01.png", "view02.png")
     assert len(idx) > 100 and read_attrs(matches)["descriptor"] == "sift"
     rerun = gift("match", feats, "--pairs", pairs, "-o", matches)
@@ -130,12 +154,22 @@ def test_from_images_to_a_model_and_pose_errors(posed_scene, tmp_path):
     assert "7 verified pairs" in result.output and "5 of 5 images registered" in result.output
     assert pycolmap.Reconstruction(str(model)).num_reg_images() == 5
     text_model = tmp_path / "text"
-    gift("reconstruct", db, "--image-dir", images, "-o", text_model, "--text", "-q")
+    gift(
+        "reconstruct",
+        "--database",
+        db,
+        "--image-dir",
+        images,
+        "--output-dir",
+        text_model,
+        "--text",
+        "-q",
+    )
     assert (text_model / "images.txt").is_file()
 
     out = tmp_path / "pose"
-    table = gift("pose-eval", posed_scene, "-o", out, "--features", feats, "--matches", matches,
-                 "--pairs", pairs).output  # fmt: skip
+    table = gift("pose-eval", posed_scene, "--output-dir", out, "--features", feats,
+                 "--matches", matches, "--pairs", pairs).output  # fmt: skip
     assert "mean rotation error (deg)" in table and "planes" in table
     doc = json.loads((out / "pose_summary.json").read_text())
     assert doc["summaries"]["planes"]["num_pairs"] == 7
@@ -153,7 +187,7 @@ def test_from_images_to_a_model_and_pose_errors(posed_scene, tmp_path):
 
 def test_pose_eval_extracts_and_matches_itself(posed_scene, random_weights_dir, tmp_path):
     out = tmp_path / "pose"
-    args = ["pose-eval", posed_scene, "-o", out, "--weights", random_weights_dir,
+    args = ["pose-eval", posed_scene, "--output-dir", out, "--weights", random_weights_dir,
             "--max-keypoints", "150", "--pairs", "consecutive", "-q"]  # fmt: skip
     table = gift(*args).output  # no --descriptor: the documented default
     assert "planes" in table
@@ -174,17 +208,17 @@ def test_pose_eval_extracts_and_matches_itself(posed_scene, random_weights_dir, 
 
 def test_extract_and_match_inside_a_colmap_database(posed_scene, random_weights_dir, tmp_path):
     images, db = posed_scene / "images", tmp_path / "db.db"
-    gift("extract", images, "--colmap-db", db, "--weights", random_weights_dir,
+    gift("extract", images, "--database", db, "--weights", random_weights_dir,
          "--descriptor", "gift", "--max-keypoints", "200", "-q")  # fmt: skip
     assert has_only_colmap3_tables(db)  # a new database: schema 3
-    result = gift("match", "--colmap-db", db, "-o", tmp_path / "m.h5", "--descriptor", "gift")
+    result = gift("match", "--database", db, "-o", tmp_path / "m.h5", "--expect-descriptor", "gift")
     assert "matched 10 pair(s)" in result.output
     assert has_only_colmap3_tables(db)  # what pycolmap added is gone again
     with pycolmap.Database.open(str(db)) as database:
         assert database.num_matched_image_pairs() == 10
-    again = gift("match", "--colmap-db", db)
+    again = gift("match", "--database", db)
     assert "skipped 10 already done" in again.output
-    wrong = gift("match", "--colmap-db", db, "--descriptor", "sift", ok=False)
+    wrong = gift("match", "--database", db, "--expect-descriptor", "sift", ok=False)
     assert "holds 'gift' descriptors, expected 'sift'" in wrong.output
 
 
@@ -197,7 +231,7 @@ def test_bad_input_fails_in_one_line_and_keeps_outputs(posed_scene, scene_matche
     pairs.write_text("view00.png ghost.png\nphantom.png view01.png\n")
     result = gift("match", features, "--pairs", pairs, "-o", kept, ok=False)
     assert "2 image(s) not in" in result.output and "ghost.png, phantom.png" in result.output
-    result = gift("match", features, "-o", kept, "--descriptor", "gift", ok=False)
+    result = gift("match", features, "-o", kept, "--expect-descriptor", "gift", ok=False)
     assert "holds 'sift' descriptors, expected 'gift'" in result.output
     result = gift("match", features, "-o", kept, "--ratio", "0.8", ok=False)
     assert "matcher_config" in result.output and "--overwrite" in result.output
@@ -209,25 +243,27 @@ def test_bad_input_fails_in_one_line_and_keeps_outputs(posed_scene, scene_matche
     assert "already exists" in result.output and db.read_bytes() == b"precious"
     gift("match", usage=True)
     result = gift("match", features, "-o", tmp_path / "new.h5", "--colmap-schema", "3", usage=True)
-    assert "--colmap-schema needs --colmap-db" in result.output
+    assert "--colmap-schema needs --database" in result.output
     assert (
         "would overwrite the features" in gift("match", features, "-o", features, ok=False).output
     )
     gift("pairs", features, "-o", pairs, "--exhaustive", "--sequential", "2", usage=True)
     result = gift(
-        "pose-eval", posed_scene, "-o", tmp_path / "p", "--pairs", "sometimes", usage=True
+        "pose-eval", posed_scene, "--output-dir", tmp_path / "p", "--pairs", "sometimes", usage=True
     )
     assert "neither all nor consecutive nor a file" in result.output
-    result = gift("pose-eval", posed_scene, "-o", tmp_path / "p", "--matches", matches, usage=True)
+    result = gift(
+        "pose-eval", posed_scene, "--output-dir", tmp_path / "p", "--matches", matches, usage=True
+    )
     assert "--matches needs the --features" in result.output
     for given in ([], ["--matches", matches]):  # features made with another descriptor
-        result = gift("pose-eval", posed_scene, "-o", tmp_path / "p", "--features", features,
-                      *given, "--descriptor", "gift-dw", ok=False)  # fmt: skip
+        result = gift("pose-eval", posed_scene, "--output-dir", tmp_path / "p", "--features",
+                      features, *given, "--descriptor", "gift-dw", ok=False)  # fmt: skip
         assert f"{features}: holds 'sift' descriptors, expected 'gift-dw'" in result.output
         assert not list((tmp_path / "p").glob("*.h5")) and not list((tmp_path / "p").glob("*.json"))
     result = gift("viz", "keypoints", posed_scene / "images", features, "nope.png", "-o",
                   tmp_path / "k.png", ok=False)  # fmt: skip
     assert "no features for image 'nope.png'" in result.output
-    result = gift("reconstruct", features, "--image-dir", posed_scene, "-o", tmp_path / "r",
-                  ok=False)  # fmt: skip
+    result = gift("reconstruct", "--database", features, "--image-dir", posed_scene,
+                  "--output-dir", tmp_path / "r", ok=False)  # fmt: skip
     assert "Error:" in result.output

@@ -6,7 +6,13 @@ import cv2
 import numpy as np
 import pytest
 
-from giftcli.evaluation.pictures import INLIER_RGB, OUTLIER_RGB, draw_keypoints, draw_matches
+from giftcli.evaluation.pictures import (
+    INLIER_RGB,
+    LABEL_HEIGHT,
+    OUTLIER_RGB,
+    draw_keypoints,
+    draw_matches,
+)
 from giftcli.io.images import write_png
 
 
@@ -59,3 +65,14 @@ def test_png_round_trip_keeps_rgb_order(tmp_path):
     write_png(path, image)
     back = cv2.imread(str(path))  # BGR
     assert back.shape == (4, 5, 3) and (back[..., 2] == 200).all() and back[..., 0].max() == 0
+
+
+def test_label_is_a_band_above_the_pair():
+    image = np.zeros((40, 60, 3), np.uint8)
+    k = np.array([[10.0, 10.0]])
+    plain = draw_matches(image, image, k, k)
+    labelled = draw_matches(image, image, k, k, label="gift-xf: 1 inlier")
+    assert labelled.shape == (plain.shape[0] + LABEL_HEIGHT, plain.shape[1], 3)
+    np.testing.assert_array_equal(labelled[LABEL_HEIGHT:], plain)
+    band = labelled[:LABEL_HEIGHT]
+    assert (band == 0).all(axis=2).any() and (band == 255).all(axis=2).mean() > 0.8

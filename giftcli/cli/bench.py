@@ -10,14 +10,13 @@ from ..data.synthetic_views import ER_MAX_DEG, SPLITS
 from ..evaluation.sweeps import SWEEPS
 from ..features.presets import DEFAULT_SETTINGS
 from ..model.registry import COMPARED
-from .options import (
+from .network_options import (
     descriptor_choice,
+    descriptors_epilog,
     detector_option,
-    device_option,
     precision_option,
-    quiet_option,
-    weights_option,
 )
+from .options import device_option, output_dir_option, quiet_option, required, weights_option
 from .policy import fail, logger, setup_logging
 
 
@@ -84,10 +83,12 @@ def _apply(options):
 
 @click.group()
 def bench() -> None:
-    """Evaluate descriptors: PCK on pair sets, synthetic sets, sweeps."""
+    """`bench pck` scores descriptors on pair sets with ground-truth homographies,
+    `bench make-synthetic` makes such sets, `bench sweep` plots PCK against rotation and
+    scale. Real photographs: `make bench STRECHA=PATH` (docs/evaluation.md)."""
 
 
-@bench.command("pck")
+@bench.command("pck", epilog=descriptors_epilog)
 @click.argument("data", type=click.Path(file_okay=False, path_type=Path))
 @descriptor_option
 @_apply(detector_options)
@@ -150,13 +151,7 @@ def pck(
 
 @bench.command("make-synthetic")
 @click.argument("image_dir", type=click.Path(file_okay=False, path_type=Path))
-@click.option(
-    "-o",
-    "--output",
-    type=click.Path(file_okay=False, path_type=Path),
-    required=True,
-    help="set root; each split goes to OUTPUT/<split>/NNNN/{1.png,2.png,H_1_2}",
-)
+@output_dir_option("set root; each split goes to OUTPUT_DIR/<split>/NNNN/{1.png,2.png,H_1_2}")
 @click.option(
     "--split",
     "splits",
@@ -164,6 +159,8 @@ def pck(
     multiple=True,
     default=SPLITS,
     show_default=True,
+    help="illum: lighting; view: viewpoint; es: zoom by 2.8-4x; er: in-plane rotation "
+    "(repeat for several)",
 )
 @click.option(
     "--num-pairs",
@@ -172,7 +169,9 @@ def pck(
     show_default=True,
     help="pairs per split (from images)",
 )
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option(
+    "--seed", type=int, default=0, show_default=True, help="seed of the random homographies"
+)
 @click.option(
     "--er-range",
     type=click.Choice(sorted(ER_MAX_DEG)),
@@ -209,7 +208,7 @@ def pck(
 @quiet_option
 def make_synthetic(
     image_dir: Path,
-    output: Path,
+    output_dir: Path | None,
     splits: tuple[str, ...],
     num_pairs: int,
     seed: int,
@@ -226,6 +225,7 @@ def make_synthetic(
     from ..io.images import list_images
 
     setup_logging(quiet)
+    required(output_dir, "--output-dir")
     if from_pairs:
         base = load_pairs(image_dir)
     else:
@@ -236,7 +236,7 @@ def make_synthetic(
         if from_pairs:
             written = write_pair_variants(
                 base,
-                output,
+                output_dir,
                 split,
                 seed,
                 max_side=resize_max,
@@ -247,7 +247,7 @@ def make_synthetic(
         else:
             written = write_synthetic_set(
                 paths,
-                output,
+                output_dir,
                 split,
                 num_pairs,
                 seed,
@@ -256,18 +256,12 @@ def make_synthetic(
                 overwrite=overwrite,
                 progress=not quiet,
             )
-        logger.info("wrote %d %s pairs to %s", len(written), split, output / split)
+        logger.info("wrote %d %s pairs to %s", len(written), split, output_dir / split)
 
 
-@bench.command("sweep")
+@bench.command("sweep", epilog=descriptors_epilog)
 @click.argument("image_dir", type=click.Path(file_okay=False, path_type=Path))
-@click.option(
-    "-o",
-    "--output",
-    type=click.Path(file_okay=False, path_type=Path),
-    required=True,
-    help="folder for sweep_<kind>.csv and sweep_<kind>.png",
-)
+@output_dir_option("folder for sweep_<kind>.csv and sweep_<kind>.png")
 @click.option(
     "--kind",
     "kinds",
@@ -275,6 +269,7 @@ def make_synthetic(
     multiple=True,
     default=tuple(SWEEPS),
     show_default=True,
+    help="which sweep (repeat for both): in-plane rotation or zoom",
 )
 @descriptor_option
 @_apply(detector_options)
@@ -306,7 +301,7 @@ def make_synthetic(
 @quiet_option
 def sweep(
     image_dir: Path,
-    output: Path,
+    output_dir: Path | None,
     kinds: tuple[str, ...],
     descriptor_names: tuple[str, ...],
     detector: str,
@@ -329,6 +324,7 @@ def sweep(
     from ..io.images import list_images, read_image
 
     setup_logging(quiet)
+    required(output_dir, "--output-dir")
     names = list_images(image_dir, image_list)[:num_images]
     if not names:
         fail(f"{image_dir}: no images found (looked for jpg, png, ppm, ...)")
@@ -340,6 +336,6 @@ def sweep(
     for kind in dict.fromkeys(kinds):
         values = {"rotation": rotations, "scale": scales}[kind]
         result = sweep_pck(images, det, descriptors, kind, values, progress=not quiet)
-        csv_path, png_path = write_sweep(result, output)
+        csv_path, png_path = write_sweep(result, output_dir)
         logger.info("wrote %s and %s", csv_path, png_path)
         click.echo(result.to_markdown())

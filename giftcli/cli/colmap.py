@@ -6,16 +6,18 @@ from pathlib import Path
 
 import click
 
-from ..io.colmap.cameras import CAMERA_MODELS, DEFAULT_CAMERA_MODEL
 from .options import (
+    camera_options,
     colmap_logging,
     colmap_schema_option,
     existing_dir,
     existing_file,
     output_dir,
+    output_dir_option,
     output_file,
     overwrite_option,
     quiet_option,
+    required,
     verify_error_option,
 )
 from .policy import logger, setup_logging, usage_error
@@ -29,18 +31,7 @@ from .policy import logger, setup_logging, usage_error
 @click.option(
     "--pairs", "pairs_path", type=existing_file, help="import these pairs (default: all matched)"
 )
-@click.option(
-    "--camera-model",
-    type=click.Choice(CAMERA_MODELS),
-    default=DEFAULT_CAMERA_MODEL,
-    show_default=True,
-)
-@click.option("--single-camera", is_flag=True, help="one camera shared by all images")
-@click.option(
-    "--intrinsics",
-    type=existing_file,
-    help="known cameras, lines 'NAME MODEL WIDTH HEIGHT PARAMS...' (hloc's format)",
-)
+@camera_options
 @verify_error_option
 @click.option(
     "--min-inliers",
@@ -74,7 +65,8 @@ def import_colmap(
     overwrite: bool,
     quiet: bool,
 ) -> None:
-    """Write FEATURES and MATCHES into a new COLMAP database and verify the pairs."""
+    """FEATURES and MATCHES are the files of gift extract -o and gift match -o (or
+    hloc's); their keypoints must agree (each matched pair stores their digests)."""
     from ..io.colmap.verification import VerificationOptions
     from ..sfm.colmap_import import import_colmap as run_import
 
@@ -125,10 +117,19 @@ def _reconstruct(database: Path, image_dir: Path, output: Path, **options: objec
 
 
 @click.command()
-@click.argument("database", type=existing_file)
+@click.argument("database_argument", metavar="[DATABASE]", type=existing_file, required=False)
+@click.option(
+    "--database", type=existing_file, help="COLMAP database with verified pairs (import-colmap)"
+)
 @click.option("--image-dir", type=existing_dir, required=True, help="the images")
-@click.option("-o", "--output", type=output_dir, required=True, help="folder for the model")
-@click.option("--min-model-size", type=click.IntRange(min=2), default=3, show_default=True)
+@output_dir_option("folder for the model (the largest one COLMAP's mapper makes)")
+@click.option(
+    "--min-model-size",
+    type=click.IntRange(min=2),
+    default=3,
+    show_default=True,
+    help="fewest registered images for a model to be kept",
+)
 @click.option(
     "--refine-intrinsics/--fixed-intrinsics",
     default=True,
@@ -139,22 +140,30 @@ def _reconstruct(database: Path, image_dir: Path, output: Path, **options: objec
 @overwrite_option
 @quiet_option
 def reconstruct(
-    database: Path,
+    database_argument: Path | None,
+    database: Path | None,
     image_dir: Path,
-    output: Path,
+    output_dir: Path | None,
     min_model_size: int,
     refine_intrinsics: bool,
     text: bool,
     overwrite: bool,
     quiet: bool,
 ) -> None:
-    """Incremental mapping (COLMAP) on DATABASE; writes the largest model."""
+    """The database as a positional DATABASE is the old spelling of --database."""
     setup_logging(quiet)
+    if database_argument is not None:
+        if database is not None:
+            usage_error("give the database once: --database DB")
+        logger.warning("a positional DATABASE is now --database DATABASE; the old form goes")
+        database = database_argument
+    required(database, "--database")
+    required(output_dir, "--output-dir")
     colmap_logging(quiet)
     _reconstruct(
         database,
         image_dir,
-        output,
+        output_dir,
         min_model_size=min_model_size,
         refine_intrinsics=refine_intrinsics,
         text=text,

@@ -11,16 +11,21 @@ if TYPE_CHECKING:
     from ..cluster.engine import ClusterSpec
 
 from ..features.presets import DEFAULT_PRESET, DEFAULT_SETTINGS, PRESETS
-from .options import (
-    cluster_option,
-    colmap_schema_option,
+from .network_options import (
     descriptor_choice,
     descriptors_epilog,
     detector_option,
+    precision_option,
+    presets_epilog,
+)
+from .options import (
+    camera_options,
+    cluster_option,
+    colmap_schema_option,
+    database_option,
     device_option,
     existing_file,
     output_file,
-    precision_option,
     quiet_option,
     shard_size_option,
     weights_option,
@@ -31,15 +36,12 @@ SETTINGS = ("descriptor", "detector", "max_keypoints", "grid_step", "resize_max"
 """The options that :class:`giftcli.features.presets.ExtractSettings` holds."""
 
 
-@click.command(epilog=descriptors_epilog)
+@click.command(epilog=descriptors_epilog + "\n\n" + presets_epilog)
 @click.argument("image_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option("-o", "--output", type=output_file, help="features file (hloc HDF5 layout)")
-@click.option(
-    "--colmap-db",
-    type=output_file,
-    help="write into a COLMAP database instead of (or as well as) HDF5",
-)
+@database_option("COLMAP database to write the features into, instead of or besides -o")
 @colmap_schema_option
+@camera_options
 @click.option(
     "--image-list",
     type=existing_file,
@@ -101,8 +103,11 @@ def extract(
     ctx: click.Context,
     image_dir: Path,
     output: Path | None,
-    colmap_db: Path | None,
+    database: Path | None,
     colmap_schema: int | None,
+    camera_model: str,
+    single_camera: bool,
+    intrinsics: Path | None,
     image_list: Path | None,
     preset: str,
     weights: Path | None,
@@ -115,16 +120,23 @@ def extract(
     quiet: bool,
     **settings: object,
 ) -> None:
-    """Detect keypoints and describe them for every image under IMAGE_DIR."""
+    """IMAGE_DIR is searched recursively for images (jpg, png, ppm, ...); a rerun
+    resumes where a killed run stopped."""
     from dataclasses import replace
 
     from ..dispatch import extract as run_extract
+    from ..io.colmap.cameras import CameraOptions
 
     setup_logging(quiet)
-    if output is None and colmap_db is None:
-        usage_error("give an output: -o feats.h5 and/or --colmap-db db.db")
-    if colmap_schema is not None and colmap_db is None:
-        usage_error("--colmap-schema needs --colmap-db")
+    if output is None and database is None:
+        usage_error("give an output: -o feats.h5 and/or --database db.db")
+    for option, value in (
+        ("--colmap-schema", colmap_schema),
+        ("--intrinsics", intrinsics),
+        ("--single-camera", single_camera or None),
+    ):
+        if value is not None and database is None:
+            usage_error(f"{option} needs --database")
     if shard_size is not None and cluster is None:
         usage_error("--shard-size needs --cluster")
     given = {
@@ -132,12 +144,14 @@ def extract(
         for k, v in settings.items()
         if ctx.get_parameter_source(k) is not click.core.ParameterSource.DEFAULT
     }
+    chosen = replace(PRESETS[preset], **given)
     report = run_extract(
         image_dir,
         output,
-        replace(PRESETS[preset], **given),
-        colmap_db=colmap_db,
+        chosen,
+        colmap_db=database,
         colmap_schema=colmap_schema,
+        cameras=CameraOptions(camera_model, single_camera, intrinsics),
         image_list=image_list,
         weights=weights,
         device=device,
@@ -149,11 +163,15 @@ def extract(
         shard_size=shard_size,
     )
     logger.info(
-        "extracted %d image(s), skipped %d already done, %d without keypoints, %d failed",
+        "extracted %d image(s), skipped %d already done, %d without keypoints, %d failed; "
+        "%s on %s keypoints into %s",
         len(report.done),
         len(report.skipped),
         len(report.empty),
         len(report.failed),
+        chosen.descriptor,
+        chosen.detector,
+        " and ".join(str(p) for p in (output, database) if p is not None),
     )
     if report.failed:
         fail(f"{len(report.failed)} image(s) failed: " + ", ".join(sorted(report.failed)))

@@ -8,32 +8,31 @@ import click
 
 from ..features.presets import DEFAULT_SETTINGS
 from ..sfm.relative_pose import DEFAULT_ESTIMATOR, DEFAULT_THRESHOLD_PX, ESTIMATORS
+from .network_options import (
+    descriptor_choice,
+    descriptors_epilog,
+    detector_option,
+    precision_option,
+)
 from .options import (
     colmap_logging,
-    descriptor_choice,
-    detector_option,
     device_option,
     existing_dir,
     existing_file,
     max_distance_option,
-    output_dir,
-    precision_option,
+    output_dir_option,
     quiet_option,
     ratio_option,
+    renamed,
+    required,
     weights_option,
 )
 from .policy import logger, setup_logging, usage_error
 
 
-@click.command("pose-eval")
+@click.command("pose-eval", epilog=descriptors_epilog)
 @click.argument("dataset", type=existing_dir)
-@click.option(
-    "-o",
-    "--output",
-    type=output_dir,
-    required=True,
-    help="folder for features, matches, pose_pairs.csv and pose_summary.json",
-)
+@output_dir_option("folder for features, matches, pose_pairs.csv and pose_summary.json")
 @click.option("--features", type=existing_file, help="reuse this features file")
 @click.option("--matches", type=existing_file, help="reuse this matches file (needs --features)")
 @click.option(
@@ -44,15 +43,21 @@ from .policy import logger, setup_logging, usage_error
     help="all, consecutive, or a pairs file",
 )
 @click.option(
-    "--estimator", type=click.Choice(ESTIMATORS), default=DEFAULT_ESTIMATOR, show_default=True
+    "--estimator",
+    type=click.Choice(ESTIMATORS),
+    default=DEFAULT_ESTIMATOR,
+    show_default=True,
+    help="the essential-matrix RANSAC: pycolmap's, PoseLib's (LO-RANSAC) or OpenCV's",
 )
 @click.option(
-    "--threshold",
+    "--pose-max-error",
     type=click.FloatRange(0, min_open=True),
     default=DEFAULT_THRESHOLD_PX,
     show_default=True,
-    help="RANSAC threshold, in px of the images as described (see --resize-max)",
+    help="relative-pose RANSAC: the largest epipolar error (px of the images as described, "
+    "see --resize-max) of an inlier",
 )
+@renamed("--threshold", "--pose-max-error", type=click.FloatRange(0, min_open=True))
 @detector_option
 @click.option(
     "--descriptor",
@@ -65,6 +70,7 @@ from .policy import logger, setup_logging, usage_error
     type=click.IntRange(min=1),
     default=DEFAULT_SETTINGS.max_keypoints,
     show_default=True,
+    help="DoG: keep the strongest N per image",
 )
 @click.option(
     "--resize-max",
@@ -82,12 +88,12 @@ from .policy import logger, setup_logging, usage_error
 @quiet_option
 def pose_eval(
     dataset: Path,
-    output: Path,
+    output_dir: Path | None,
     features: Path | None,
     matches: Path | None,
     pair_mode: str,
     estimator: str,
-    threshold: float,
+    pose_max_error: float,
     detector: str,
     descriptor: str | None,
     max_keypoints: int,
@@ -100,9 +106,7 @@ def pose_eval(
     overwrite: bool,
     quiet: bool,
 ) -> None:
-    """Relative-pose errors of matched features on a posed DATASET.
-
-    DATASET is a sequence (images/ with Strecha .camera files, or images/ and a COLMAP
+    """DATASET is a sequence (images/ with Strecha .camera files, or images/ and a COLMAP
     model in sparse/) or a folder of such sequences.
     """
     from ..evaluation.pose_eval import PAIR_MODES, PoseEvalConfig, evaluate_poses
@@ -112,6 +116,7 @@ def pose_eval(
     from ..runtime.devices import resolve_device
 
     setup_logging(quiet)
+    required(output_dir, "--output-dir")
     if matches is not None and features is None:
         usage_error("--matches needs the --features it was made from")
     if pair_mode not in PAIR_MODES and not Path(pair_mode).is_file():
@@ -121,7 +126,7 @@ def pose_eval(
     config = PoseEvalConfig(
         pairs=pair_mode,
         estimator=estimator,
-        threshold_px=threshold,
+        threshold_px=pose_max_error,
         matcher=MatchConfig(ratio, max_distance),
         extraction=ExtractSettings(
             descriptor or DEFAULT_SETTINGS.descriptor,
@@ -136,7 +141,7 @@ def pose_eval(
     )
     report = evaluate_poses(
         dataset,
-        output,
+        output_dir,
         config,
         features=features,
         matches=matches,

@@ -13,7 +13,8 @@ from ..model.xfeat import DESCRIPTOR_BLOCKS
 from ..training.homography_modes import MOTION_MIXES
 from ..training.samples import DOG_SIZES
 from ..training.triplet_loss import MINING_RULES
-from .options import device_option, precision_option, quiet_option
+from .network_options import precision_option
+from .options import device_option, quiet_option
 from .policy import fail, logger, setup_logging, usage_error
 
 
@@ -113,9 +114,27 @@ def _window_sizes(value: str) -> tuple[float, ...]:
     help="gift-xf-s: a block of its patch backbone that distillation trains (repeatable; "
     "the weights file then carries each) [default: the architecture's, block_fusion]",
 )
-@click.option("--stage1-steps", type=click.IntRange(min=0), default=1000, show_default=True)
-@click.option("--stage2-steps", type=click.IntRange(min=0), default=1000, show_default=True)
-@click.option("--batch-size", type=click.IntRange(min=1), default=2, show_default=True)
+@click.option(
+    "--stage1-steps",
+    type=click.IntRange(min=0),
+    default=1000,
+    show_default=True,
+    help="steps of stage 1 (the CNN on the warps; 0: none)",
+)
+@click.option(
+    "--stage2-steps",
+    type=click.IntRange(min=0),
+    default=1000,
+    show_default=True,
+    help="steps of stage 2 (the group CNNs and any tuned blocks)",
+)
+@click.option(
+    "--batch-size",
+    type=click.IntRange(min=1),
+    default=2,
+    show_default=True,
+    help="image pairs per step",
+)
 @click.option(
     "--width",
     type=click.IntRange(min=64),
@@ -123,7 +142,13 @@ def _window_sizes(value: str) -> tuple[float, ...]:
     show_default=True,
     help="training image width (the authors used 640)",
 )
-@click.option("--height", type=click.IntRange(min=48), default=240, show_default=True)
+@click.option(
+    "--height",
+    type=click.IntRange(min=48),
+    default=240,
+    show_default=True,
+    help="training image height (the authors used 480)",
+)
 @click.option(
     "--num-points",
     type=click.IntRange(min=8),
@@ -137,7 +162,13 @@ def _window_sizes(value: str) -> tuple[float, ...]:
     help="negative-candidate grid spacing in px [default: 16 * width / 640, the "
     "authors' 16 px at 640]",
 )
-@click.option("--val-every", type=click.IntRange(min=1), default=200, show_default=True)
+@click.option(
+    "--val-every",
+    type=click.IntRange(min=1),
+    default=200,
+    show_default=True,
+    help="validate on --val-dir every N steps (the best step's weights are kept)",
+)
 @click.option(
     "--mining",
     type=click.Choice(MINING_RULES),
@@ -153,8 +184,16 @@ def _window_sizes(value: str) -> tuple[float, ...]:
     help="homography mix: the reference's six modes, or half of them plus wide zooms and "
     "uniform turns over half (gift) or all (gift-r) of the circle",
 )
-@click.option("--checkpoint-every", type=click.IntRange(min=1), default=25, show_default=True)
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option(
+    "--checkpoint-every",
+    type=click.IntRange(min=1),
+    default=25,
+    show_default=True,
+    help="save a checkpoint in --run-dir every N steps",
+)
+@click.option(
+    "--seed", type=int, default=0, show_default=True, help="seed of the samples and weights"
+)
 @click.option("--resume", is_flag=True, help="continue from the checkpoints in --run-dir")
 @click.option(
     "--window-noise",
@@ -277,7 +316,8 @@ def train(
     precision: str,
     quiet: bool,
 ) -> None:
-    """Train a descriptor on the images under IMAGE_DIR (synthetic homography pairs)."""
+    """Training pairs are random homographies of the images under IMAGE_DIR; the recipe
+    of the shipped weights is `make train` (docs/model.md)."""
     from ..io.images import list_images, read_name_list
     from ..model.precision import resolve_precision
     from ..runtime.devices import resolve_device

@@ -12,6 +12,7 @@ import numpy as np
 INLIER_RGB = (0, 200, 0)
 OUTLIER_RGB = (230, 0, 0)
 KEYPOINT_RGB = (255, 210, 0)
+LABEL_HEIGHT = 32
 _SHIFT = 4  # OpenCV sub-pixel drawing: coordinates in 1/16 px
 
 
@@ -27,6 +28,7 @@ def draw_matches(
     inlier_mask: np.ndarray | None = None,
     max_matches: int | None = None,
     gap: int = 10,
+    label: str | None = None,
 ) -> np.ndarray:
     """The two images side by side with a line per match.
 
@@ -36,10 +38,12 @@ def draw_matches(
 
     Args:
         max_matches: draw at most this many, evenly spread over the matches (readability).
+        label: a line of text in a white band above the images (e.g. the descriptor and
+            the counts).
 
     Returns:
-        (max(H0, H1), W0 + gap + W1, 3) uint8 RGB. Outliers are drawn first, so
-        inliers stay visible on top.
+        (max(H0, H1), W0 + gap + W1, 3) uint8 RGB, :data:`LABEL_HEIGHT` rows more with a
+        label. Outliers are drawn first, so inliers stay visible on top.
     """
     (h0, w0), (h1, w1) = image0.shape[:2], image1.shape[:2]
     canvas = np.full((max(h0, h1), w0 + gap + w1, 3), 255, np.uint8)
@@ -60,6 +64,10 @@ def draw_matches(
             cv2.line(canvas, _fixed(p0), _fixed(p1), colour, 1, cv2.LINE_AA, _SHIFT)
             for p in (p0, p1):
                 cv2.circle(canvas, _fixed(p), 2 << _SHIFT, colour, -1, cv2.LINE_AA, _SHIFT)
+    if label:
+        band = np.full((LABEL_HEIGHT, canvas.shape[1], 3), 255, np.uint8)
+        cv2.putText(band, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
+        canvas = np.vstack([band, canvas])
     return canvas
 
 

@@ -15,6 +15,7 @@ import torch
 
 from .. import __version__
 from ..features.memory_guard import GB, DescribeCost, available_bytes
+from ..io.colmap.cameras import CameraOptions
 from ..io.colmap.schema import schema_kept
 from ..io.colmap.sinks import ColmapFeatureSink
 from ..io.features_file import H5FeatureSink
@@ -219,6 +220,7 @@ def extract(
     *,
     colmap_db: Path | None = None,
     colmap_schema: int | None = None,
+    cameras: CameraOptions = CameraOptions(),
     image_list: Path | None = None,
     weights: Path | None = None,
     device: torch.device | str = "auto",
@@ -236,6 +238,7 @@ def extract(
         output: the features file (hloc layout).
         settings: an :class:`ExtractSettings` or the name of one of :data:`PRESETS`.
         colmap_db, colmap_schema: the database and, for a new one, its schema (3 or 4).
+        cameras: how the database's cameras of new images are made.
         weights: a weights folder with a ``manifest.json`` (default: the shipped one).
         device, precision: where and in which precision learned descriptors run.
         max_memory_gb: refuse images whose description would need more (CPU only).
@@ -275,7 +278,9 @@ def extract(
             if colmap_db is not None:
                 schema = stack.enter_context(schema_kept(colmap_db, colmap_schema, overwrite))
                 sinks.append(
-                    ColmapFeatureSink(colmap_db, image_dir, attrs, overwrite, schema=schema)
+                    ColmapFeatureSink(
+                        colmap_db, image_dir, attrs, overwrite, schema=schema, cameras=cameras
+                    )
                 )
             opened.pop_all()
         sink = sinks[0] if len(sinks) == 1 else TeeSink(sinks)

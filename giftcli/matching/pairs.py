@@ -17,7 +17,6 @@ from ..io.text_lists import name_problem, read_lines
 from ..runtime.atomic import atomic_write_text
 from ..runtime.errors import GiftError
 from ..types import Pair
-from .retrieval import pairs_retrieval
 
 
 class PairsError(GiftError, ValueError):
@@ -152,6 +151,8 @@ def make_pairs(
                     f"{source}: retrieval needs a features file (gift extract -o), "
                     "not a folder or a list of images"
                 )
+            from .retrieval import pairs_retrieval  # torch, for this option only
+
             pairs += pairs_retrieval(source, retrieval, names)
     write_pairs(output, pairs)
     return dedup_pairs(pairs)

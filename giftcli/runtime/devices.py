@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
-import torch
+from typing import TYPE_CHECKING
 
 from .errors import GiftError
+
+if TYPE_CHECKING:
+    import torch
 
 DEVICE_CHOICES = ("auto", "cpu", "cuda")
 
@@ -16,6 +19,8 @@ class DeviceError(GiftError, ValueError):
 def resolve_device(choice: str | torch.device = "auto") -> torch.device:
     """``auto`` -> cuda when available, else cpu; ``cuda`` without a GPU is an error.
     A ``torch.device`` is taken as it is (already resolved)."""
+    import torch
+
     if isinstance(choice, torch.device):
         return choice
     if choice not in DEVICE_CHOICES:

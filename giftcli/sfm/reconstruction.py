@@ -85,7 +85,7 @@ def reconstruct(
         if num_verified == 0:
             raise ReconstructionError(
                 f"{database}: no verified image pairs (import matches with `gift import-colmap` "
-                "or `gift match --colmap-db` first)"
+                "or `gift match --database` first)"
             )
         options = pycolmap.IncrementalPipelineOptions()
         options.num_threads = num_threads

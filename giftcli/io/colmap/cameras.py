@@ -3,6 +3,7 @@ size and EXIF focal length, one shared camera, or known intrinsics from a file."
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 from ..text_lists import read_lines
@@ -13,6 +14,23 @@ CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV
 """The models a camera made from an image size can have (``--camera-model``)."""
 DEFAULT_FOCAL_FACTOR = 1.2
 """COLMAP's default focal length, in units of the longer image side, without EXIF."""
+
+
+@dataclass(frozen=True)
+class CameraOptions:
+    """How the cameras of new images are made (``--camera-model``, ``--single-camera``,
+    ``--intrinsics``): from each image's size and EXIF in ``model``, one shared by all
+    images, and known cameras by image name that override both."""
+
+    model: str = DEFAULT_CAMERA_MODEL
+    single: bool = False
+    intrinsics: Path | None = None
+
+    def __post_init__(self) -> None:
+        if self.model not in CAMERA_MODELS:
+            raise ColmapError(
+                f"unknown camera model {self.model!r}; choose from {list(CAMERA_MODELS)}"
+            )
 
 
 def camera_from_image_size(

@@ -9,7 +9,7 @@ descriptors in COLMAP's conventions.
 - Descriptors: SIFT as COLMAP's own uint8, ``clip(round(512 x), 0, 255)``, which COLMAP's
   matchers accept; learned float descriptors as raw float32 bytes (type UNDEFINED in
   schema 4, which has a type column), which gift reads back and COLMAP's matchers cannot
-  use (match them with ``gift match --colmap-db``); the provenance says which
+  use (match them with ``gift match --database``); the provenance says which
   descriptor is stored.
 - The provenance attributes of a gift features file are kept in an extra table
   ``gift_attributes`` that COLMAP ignores.

@@ -1,5 +1,5 @@
-"""COLMAP databases as outputs of ``gift extract --colmap-db`` (features) and
-``gift match --colmap-db`` (matches, then verified two-view geometries)."""
+"""COLMAP databases as outputs of ``gift extract --database`` (features) and
+``gift match --database`` (matches, then verified two-view geometries)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from ...types import Features, Pair
 from ..features_file import iter_features
 from ..matches_file import MatchInputError, iter_matches0, matches0_to_pairs
 from ..staged_h5 import OutputMismatchError
-from .cameras import camera_from_image_size
+from .cameras import CameraOptions, camera_from_image_size, read_intrinsics
 from .database import (
     encode_descriptors,
     open_database,
@@ -23,7 +23,14 @@ from .database import (
     write_db_attrs,
     write_image_and_frame,
 )
-from .schema import DEFAULT_SCHEMA, create_schema3, read_schema, remove_database, replace_database
+from .schema import (
+    DEFAULT_SCHEMA,
+    ColmapError,
+    create_schema3,
+    read_schema,
+    remove_database,
+    replace_database,
+)
 from .verification import VerificationOptions, verify_database
 
 logger = logging.getLogger("giftcli")
@@ -33,15 +40,17 @@ class ColmapFeatureSink:
     """Features into a COLMAP database (the ``FeatureSink`` of ``gift extract``).
 
     Each image (camera, rig, frame, image, keypoints, descriptors) is written in one
-    transaction, so a crash never leaves half an image and a rerun resumes. An image
-    already in the database without features (e.g. from COLMAP's own import) keeps
-    its camera. With ``overwrite``, a fresh database is built beside the old one and
-    replaces it on :meth:`close` (:meth:`abort` deletes it and keeps the old one). A new
-    database gets the tables of ``schema``; work on a schema-3 one inside
-    :func:`giftcli.io.colmap.schema.schema_kept`.
+    transaction, so a crash never leaves half an image and a rerun resumes. A new
+    image's camera is made as ``cameras`` says; an image already in the database without
+    features (e.g. from COLMAP's own import) keeps its camera. With ``overwrite``, a
+    fresh database is built beside the old one and replaces it on :meth:`close`
+    (:meth:`abort` deletes it and keeps the old one). A new database gets the tables of
+    ``schema``; work on a schema-3 one inside :func:`giftcli.io.colmap.schema.schema_kept`.
 
     Raises:
         OutputMismatchError: the database holds features made with other settings.
+        ColmapError: an unreadable intrinsics file; later, from :meth:`put`, an image
+            whose size differs from its known camera or from the single camera's.
     """
 
     def __init__(
@@ -51,6 +60,7 @@ class ColmapFeatureSink:
         attrs: dict,
         overwrite: bool = False,
         schema: int = DEFAULT_SCHEMA,
+        cameras: CameraOptions = CameraOptions(),
     ):
         import pycolmap
 
@@ -65,8 +75,21 @@ class ColmapFeatureSink:
         elif schema == 3:
             create_schema3(self.work)
         write_db_attrs(self.work, self.attrs)  # before pycolmap opens it (see above)
+        self.cameras = cameras
+        self.known = read_intrinsics(cameras.intrinsics) if cameras.intrinsics else {}
         self.db = pycolmap.Database.open(str(self.work))
+        self.shared = self._shared_camera() if cameras.single else None
         self.written = 0  # images written by this run
+
+    def _shared_camera(self) -> tuple[int, int, tuple[int, int]] | None:
+        """The single camera a resumed ``--single-camera`` run goes on with:
+        (camera_id, rig_id, size), or None before the first image."""
+        images = self.db.read_all_images()
+        if not images:
+            return None
+        camera = self.db.read_camera(images[0].camera_id)
+        rig = self.db.read_rig_with_sensor(camera.sensor_id)
+        return camera.camera_id, rig.rig_id, (camera.width, camera.height)
 
     def _check_resumable(self, existing: dict) -> None:
         if not existing:
@@ -113,9 +136,8 @@ class ColmapFeatureSink:
         if image is not None and self.db.exists_keypoints(image.image_id):
             return 0  # done before (a resumed run that also writes another sink)
         if image is None:
-            w, h = features.image_size
-            camera = camera_from_image_size(w, h, image_path=self.image_dir / name)
-            image_id = write_image_and_frame(self.db, name, *write_camera_and_rig(self.db, camera))
+            camera_id, rig_id = self._camera_for(name, *features.image_size)
+            image_id = write_image_and_frame(self.db, name, camera_id, rig_id)
         else:
             image_id = image.image_id
         self.db.write_keypoints(image_id, to_colmap_keypoints(features.keypoints))
@@ -123,6 +145,30 @@ class ColmapFeatureSink:
             image_id, encode_descriptors(self.attrs["descriptor"], features.descriptors)
         )
         return 1
+
+    def _camera_for(self, name: str, width: int, height: int) -> tuple[int, int]:
+        """(camera_id, rig_id) for a new image: the single camera, or a new one."""
+        size = (int(width), int(height))
+        if self.shared is not None:
+            camera_id, rig_id, shared_size = self.shared
+            if size != shared_size:
+                raise ColmapError(
+                    f"{self.path}: --single-camera needs one image size; {name} is "
+                    f"{size[0]}x{size[1]}, the camera {shared_size[0]}x{shared_size[1]}"
+                )
+            return camera_id, rig_id
+        camera = self.known.get(name)
+        if camera is not None and (camera.width, camera.height) != size:
+            raise ColmapError(
+                f"{self.cameras.intrinsics}: {name} is {camera.width}x{camera.height} there, "
+                f"but the image is {size[0]}x{size[1]}"
+            )
+        if camera is None:
+            camera = camera_from_image_size(*size, self.cameras.model, self.image_dir / name)
+        ids = write_camera_and_rig(self.db, camera)
+        if self.cameras.single:
+            self.shared = (*ids, size)
+        return ids
 
     def close(self) -> None:
         self.db.close()
@@ -142,7 +188,7 @@ class ColmapMatchSink:
     """Matches into a database whose images hold the matched keypoints; verified on close.
 
     Args:
-        database: an existing database (e.g. from ``gift extract --colmap-db``).
+        database: an existing database (e.g. from ``gift extract --database``).
         keypoint_counts: ``{name: number of keypoints}`` of every image to be matched,
             from the feature source; each must be in the database with that many.
 
@@ -209,6 +255,30 @@ class ColmapMatchSink:
         with pycolmap.DatabaseTransaction(self.db):
             for (name0, name1), matches0, scores0 in iter_matches0(source, todo):
                 self.put(name0, name1, matches0, scores0)
+
+    def _camera_for(self, name: str, width: int, height: int) -> tuple[int, int]:
+        """(camera_id, rig_id) for a new image: the single camera, or a new one."""
+        size = (int(width), int(height))
+        if self.shared is not None:
+            camera_id, rig_id, shared_size = self.shared
+            if size != shared_size:
+                raise ColmapError(
+                    f"{self.path}: --single-camera needs one image size; {name} is "
+                    f"{size[0]}x{size[1]}, the camera {shared_size[0]}x{shared_size[1]}"
+                )
+            return camera_id, rig_id
+        camera = self.known.get(name)
+        if camera is not None and (camera.width, camera.height) != size:
+            raise ColmapError(
+                f"{self.cameras.intrinsics}: {name} is {camera.width}x{camera.height} there, "
+                f"but the image is {size[0]}x{size[1]}"
+            )
+        if camera is None:
+            camera = camera_from_image_size(*size, self.cameras.model, self.image_dir / name)
+        ids = write_camera_and_rig(self.db, camera)
+        if self.cameras.single:
+            self.shared = (*ids, size)
+        return ids
 
     def close(self) -> None:
         self.db.close()

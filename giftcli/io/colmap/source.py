@@ -1,5 +1,5 @@
-"""Features read back from a COLMAP database: what ``gift extract --colmap-db`` wrote, or
-COLMAP's own SIFT (the feature source of ``gift match --colmap-db``)."""
+"""Features read back from a COLMAP database: what ``gift extract --database`` wrote, or
+COLMAP's own SIFT (the feature source of ``gift match --database``)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from .schema import ColmapError, read_schema
 
 
 class ColmapFeatureSource:
-    """Features read back from a database written by ``gift extract --colmap-db``, or
+    """Features read back from a database written by ``gift extract --database``, or
     one holding COLMAP's own SIFT (``colmap feature_extractor``, 3.x or 4.x). Work on a
     schema-3 database inside :func:`giftcli.io.colmap.schema.schema_kept`.
 
@@ -52,7 +52,7 @@ class ColmapFeatureSource:
                 raise ColmapError(
                     f"{self.path}: no descriptors gift can match in this "
                     f"{found or 'empty'} database: gift reads COLMAP's SIFT "
-                    f"(uint8, {SIFT_BYTES} per keypoint) and what `gift extract --colmap-db` wrote"
+                    f"(uint8, {SIFT_BYTES} per keypoint) and what `gift extract --database` wrote"
                 )
             self.attrs = {"descriptor": SIFT, "descriptor_dim": SIFT_BYTES}
 
