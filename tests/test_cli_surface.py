@@ -211,3 +211,14 @@ def test_info_refuses_an_empty_hdf5(tmp_path):
 def test_summary_is_plain_json(scene_matches):
     features, _ = scene_matches
     assert json.loads(json.dumps(summarize(Path(features))))["images"] == 5
+
+
+def test_extract_summary_names_the_output_and_its_keypoints(posed_scene, tmp_path):
+    out = tmp_path / "f.h5"
+    result = gift("extract", posed_scene / "images", "-o", out, *SIFT[:-1])
+    assert result.exit_code == 0, result.output
+    counts = summarize(out)["keypoints_per_image"]
+    assert (
+        f"{out}: 5 image(s), sift descriptors on dog keypoints, {counts['median']:g} per image "
+        f"({counts['min']}-{counts['max']})"
+    ) in result.output

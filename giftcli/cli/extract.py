@@ -126,6 +126,7 @@ def extract(
 
     from ..dispatch import extract as run_extract
     from ..io.colmap.cameras import CameraOptions
+    from ..io.file_summary import summarize
 
     setup_logging(quiet)
     if output is None and database is None:
@@ -163,15 +164,24 @@ def extract(
         shard_size=shard_size,
     )
     logger.info(
-        "extracted %d image(s), skipped %d already done, %d without keypoints, %d failed; "
-        "%s on %s keypoints into %s",
+        "extracted %d image(s), skipped %d already done, %d without keypoints, %d failed",
         len(report.done),
         len(report.skipped),
         len(report.empty),
         len(report.failed),
-        chosen.descriptor,
-        chosen.detector,
-        " and ".join(str(p) for p in (output, database) if p is not None),
     )
+    for path in (p for p in (output, database) if p is not None):
+        held = summarize(path)
+        per_image = held["keypoints_per_image"] or {"min": 0, "median": 0, "max": 0}
+        logger.info(
+            "%s: %d image(s), %s descriptors on %s keypoints, %g per image (%d-%d)",
+            path,
+            held["images"],
+            chosen.descriptor,
+            chosen.detector,
+            per_image["median"],
+            per_image["min"],
+            per_image["max"],
+        )
     if report.failed:
         fail(f"{len(report.failed)} image(s) failed: " + ", ".join(sorted(report.failed)))

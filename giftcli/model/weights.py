@@ -48,6 +48,16 @@ BACKBONE_PREFIX = "extractor."
 PATCH_BACKBONE_PREFIX = "patch_extractor."
 """State-dict keys of a model's patch backbone (shipped: its ``patch.blocks`` alone)."""
 
+EMBEDDER_PREFIX = "embedder."
+"""State-dict keys of a group model's group CNNs."""
+
+
+def substate(state: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
+    """The tensors of a model's ``state`` under ``prefix`` (one of the prefixes above, or
+    a block of one: ``extractor.net.``), keyed as the part's own state dict."""
+    return {k.removeprefix(prefix): v for k, v in state.items() if k.startswith(prefix)}
+
+
 WEIGHTS_ENV = "GIFT_WEIGHTS_DIR"
 
 logger = logging.getLogger("giftcli")

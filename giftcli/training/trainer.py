@@ -38,12 +38,14 @@ from ..model.group_sampling import GIFT_GRID
 from ..model.precision import DTYPES
 from ..model.weights import (
     BACKBONE_PREFIX,
+    EMBEDDER_PREFIX,
     PATCH_BACKBONE_PREFIX,
     WeightsError,
     load_xfeat_state,
     register_weights,
     save_torch_atomic,
     sha256_file,
+    substate,
 )
 from ..runtime.atomic import atomic_write_text
 from .distillation import MIN_KEYPOINTS, distillation_images, distillation_loss
@@ -262,8 +264,7 @@ class Trainer:
         net, blocks = model.patch_extractor.net, model.settings.patch.blocks
         if self.stage2_from is not None:
             state = torch.load(self.stage2_from, map_location="cpu", weights_only=True)
-            prefix = f"{PATCH_BACKBONE_PREFIX}net."
-            taken = {k.removeprefix(prefix): v for k, v in state.items() if k.startswith(prefix)}
+            taken = substate(state, f"{PATCH_BACKBONE_PREFIX}net.")
             if taken:
                 net.load_state_dict(taken, strict=False)
                 logger.info("distillation starts from the patch backbone of %s", self.stage2_from)
@@ -312,15 +313,11 @@ class Trainer:
             state = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as e:  # noqa: BLE001 - any failure here means the file is unusable
             raise WeightsError(f"{path}: cannot load weights: {e}") from e
-        embedder = {
-            k.removeprefix("embedder."): v for k, v in state.items() if k.startswith("embedder.")
-        }
         try:
-            model.embedder.load_state_dict(embedder, strict=True)
+            model.embedder.load_state_dict(substate(state, EMBEDDER_PREFIX), strict=True)
         except RuntimeError as e:
             raise WeightsError(f"{path}: not group CNNs of {self.config.model}: {e}") from e
-        net = f"{BACKBONE_PREFIX}net."
-        tuned = {k.removeprefix(net): v for k, v in state.items() if k.startswith(net)}
+        tuned = substate(state, f"{BACKBONE_PREFIX}net.")
         untrained = sorted({k.split(".")[0] for k in tuned} - set(self.settings.tuned_blocks))
         if untrained:
             raise WeightsError(f"{path}: its tuned blocks {untrained} are not tuned in this run")
