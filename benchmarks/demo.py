@@ -22,6 +22,7 @@ import giftcli
 from giftcli.evaluation.ground_truth import load_ground_truth
 from giftcli.evaluation.pictures import draw_matches
 from giftcli.evaluation.pose_metrics import TABLE_ROWS, format_table
+from giftcli.io.colmap.cameras import CameraOptions
 from giftcli.io.images import write_png
 from giftcli.io.matches_file import read_pair_matches
 from giftcli.model.weights import WeightsError
@@ -62,7 +63,11 @@ def run_descriptor(name: str, out: Path, weights: Path | None) -> dict:
 
     write_intrinsics(out / "intrinsics.txt", cameras)
     imported = giftcli.import_colmap(
-        features, matches, out / "database.db", image_dir, intrinsics=out / "intrinsics.txt"
+        features,
+        matches,
+        out / "database.db",
+        image_dir,
+        cameras=CameraOptions(intrinsics=out / "intrinsics.txt"),
     )
     try:
         model = giftcli.reconstruct(imported.database, image_dir, out / "model", num_threads=2)

@@ -30,6 +30,7 @@ from giftcli.runtime.cpu_defaults import apply_cpu_runtime_defaults
 apply_cpu_runtime_defaults()  # before torch loads, as the `gift` command does
 
 import argparse
+import copy
 import functools
 import operator
 import os
@@ -47,7 +48,7 @@ import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
-from giftcli.features.descriptors import XFeatDescriptor
+from giftcli.features.descriptors import XFeatDescriptor, model_descriptors
 from giftcli.features.detectors import DoGDetector, XFeatDetector
 from giftcli.io.images import read_image, to_gray
 from giftcli.model import fused_norm
@@ -157,8 +158,8 @@ def matmul_rates(repeats: int) -> dict[str, float]:
 
 
 def stage_profile(model, image, keypoints, repeats: int) -> list[tuple[str, float, float]]:
-    """A GIFT model's describe step stage by stage, as :meth:`GIFTModel.describe` runs
-    them: ``(stage, median seconds, GFLOP)`` with the FLOPs counted by PyTorch's
+    """A GIFT model's describe step stage by stage, as its ``forward`` runs them:
+    ``(stage, median seconds, GFLOP)`` with the FLOPs counted by PyTorch's
     FlopCounterMode (the jobs run in order for it: it counts in its own thread)."""
     xy, sizes, angles = keypoints.xy, keypoints.sizes, keypoints.angles
     gfeats = model.window_features(image, xy, sizes, angles)
@@ -172,7 +173,7 @@ def stage_profile(model, image, keypoints, repeats: int) -> list[tuple[str, floa
         stages["keypoint patches"] = lambda: model.patch_part(image, xy, sizes, angles)
     if model.settings.image_share:
         stages["whole image at the keypoints"] = lambda: model.image_part(image, xy)
-    stages["describe, all of it"] = lambda: model.describe(image, xy, sizes, angles)
+    stages["describe, all of it"] = lambda: model_descriptors(model, image, keypoints)
     rows = []
     with torch.no_grad():
         for name, fn in stages.items():
@@ -259,6 +260,8 @@ def main() -> None:
     xfeat_detector = XFeatDetector(max_keypoints=NUM_KEYPOINTS)
     cnn = model.extractor
     bf16 = torch.bfloat16
+    model_bf16 = copy.deepcopy(model).set_precision(bf16)
+    windowed_bf16 = copy.deepcopy(windowed).set_precision(bf16)
     warps = warp_group(image, keypoints, GIFT_GRID)
     flops = cnn_flops(cnn, [img.shape[:2] for img in warps.images])
 
@@ -287,35 +290,35 @@ def main() -> None:
                 lambda: model.embedder(feats.to(bf16)), args.repeats
             ),
             "gift describe, total, fp32": timed(
-                lambda: model.describe(image, keypoints), args.repeats
+                lambda: model_descriptors(model, image, keypoints), args.repeats
             ),
             "gift describe, total, bf16": timed(
-                lambda: model.describe(image, keypoints, dtype=bf16), args.repeats
+                lambda: model_descriptors(model_bf16, image, keypoints), args.repeats
             ),
             "gift describe, fp32, passes in order": in_order_timed(
-                lambda: model.describe(image, keypoints), args.repeats
+                lambda: model_descriptors(model, image, keypoints), args.repeats
             ),
             "gift describe, fp32, PyTorch norm": torch_norm_timed(
-                lambda: model.describe(image, keypoints), args.repeats
+                lambda: model_descriptors(model, image, keypoints), args.repeats
             ),
             "gift-dw describe (11x8 group), fp32": timed(
-                lambda: windowed.describe(image, dog.xy, dog.sizes, dog.angles), args.repeats
+                lambda: model_descriptors(windowed, image, dog), args.repeats
             ),
             "gift-dw describe, fp32, passes in order": in_order_timed(
-                lambda: windowed.describe(image, dog.xy, dog.sizes, dog.angles), args.repeats
+                lambda: model_descriptors(windowed, image, dog), args.repeats
             ),
             "gift-dw describe, fp32, PyTorch norm": torch_norm_timed(
-                lambda: windowed.describe(image, dog.xy, dog.sizes, dog.angles), args.repeats
+                lambda: model_descriptors(windowed, image, dog), args.repeats
             ),
             "gift-dw describe (11x8 group), bf16": timed(
-                lambda: windowed.describe(image, dog.xy, dog.sizes, dog.angles, dtype=bf16),
+                lambda: model_descriptors(windowed_bf16, image, dog),
                 args.repeats,
             ),
             "gift-xf describe (11x8 group, XFeat), fp32": timed(
-                lambda: on_xfeat.describe(image, dog.xy, dog.sizes, dog.angles), args.repeats
+                lambda: model_descriptors(on_xfeat, image, dog), args.repeats
             ),
             "gift-xf-s describe (11x5 group), fp32": timed(
-                lambda: upright_xfeat.describe(image, dog.xy, dog.sizes, dog.angles), args.repeats
+                lambda: model_descriptors(upright_xfeat, image, dog), args.repeats
             ),
             "xfeat describe (at the DoG keypoints)": timed(
                 lambda: xfeat.describe(image, dog), args.repeats

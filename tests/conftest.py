@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from giftcli.model.descriptor_models import build_model
+from giftcli.model.descriptor_models import build_model, model_inputs
 from giftcli.model.registry import TRAINABLE, architecture
 from giftcli.model.weights import (
     WEIGHTS_ENV,
@@ -51,6 +51,16 @@ def torch_threads(n: int):
             del os.environ["OMP_NUM_THREADS"]
         else:
             os.environ["OMP_NUM_THREADS"] = env
+
+
+@torch.no_grad()
+def describe(model, image, xy, sizes=None, angles=None, batched: bool = True) -> np.ndarray:
+    """A learned model's descriptors of numpy input, as its ``forward`` gives them
+    (``batched=False``: the same parts with the warps described one by one)."""
+    inputs = model_inputs(image, xy, sizes, angles)
+    if batched:
+        return model(*inputs).numpy()
+    return model.join(model.read_parts(*inputs, batched=False), in_jobs=True).numpy()
 
 
 def make_texture(height: int = 240, width: int = 320, seed: int = 0) -> np.ndarray:

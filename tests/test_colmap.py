@@ -15,7 +15,7 @@ from giftcli.evaluation.ground_truth import read_colmap_model
 from giftcli.features.descriptors import load_descriptor
 from giftcli.features.detectors import make_detector
 from giftcli.features.extraction import extract_features, provenance
-from giftcli.io.colmap.cameras import read_intrinsics
+from giftcli.io.colmap.cameras import CameraOptions, read_intrinsics
 from giftcli.io.colmap.schema import ColmapError, read_schema, schema_kept
 from giftcli.io.colmap.sinks import ColmapFeatureSink, ColmapMatchSink
 from giftcli.io.colmap.source import ColmapFeatureSource
@@ -54,7 +54,12 @@ def test_import_writes_what_colmaps_importer_writes(posed_scene, scene_matches, 
     intrinsics = write_intrinsics_file(tmp_path / "intrinsics.txt", truth)
     database = tmp_path / "db.db"
     report = import_colmap(
-        features, matches, database, posed_scene / "images", intrinsics=intrinsics, schema=schema
+        features,
+        matches,
+        database,
+        posed_scene / "images",
+        cameras=CameraOptions(intrinsics=intrinsics),
+        schema=schema,
     )
     assert (report.num_images, report.num_pairs) == (5, 10)
     assert report.num_verified_pairs == 10 and report.num_inlier_matches > 0.8 * report.num_matches
@@ -107,8 +112,7 @@ def test_default_and_single_cameras(scene_matches, tmp_path):
         features,
         matches,
         database,
-        camera_model="PINHOLE",
-        single_camera=True,
+        cameras=CameraOptions("PINHOLE", single=True),
         overwrite=True,
         schema=4,
     )
@@ -129,10 +133,14 @@ def test_bad_input_is_refused_and_nothing_is_lost(posed_scene, scene_matches, tm
     bad = tmp_path / "intrinsics.txt"
     bad.write_text("view00.png PINHOLE 320 240 260 260 160\n")
     with pytest.raises(ColmapError, match=r"intrinsics.txt:1: PINHOLE takes 4 parameters, got 3"):
-        import_colmap(features, matches, database, intrinsics=bad, overwrite=True)
+        import_colmap(
+            features, matches, database, cameras=CameraOptions(intrinsics=bad), overwrite=True
+        )
     bad.write_text("view00.png PINHOLE 640 480 260 260 160 120\n")
     with pytest.raises(ColmapError, match="is 640x480 there, but 320x240"):
-        import_colmap(features, matches, database, intrinsics=bad, overwrite=True)
+        import_colmap(
+            features, matches, database, cameras=CameraOptions(intrinsics=bad), overwrite=True
+        )
     bad.write_text("view00.png FISHY 320 240 1 2 3\n")
     with pytest.raises(ColmapError, match="unknown camera model 'FISHY'"):
         read_intrinsics(bad)

@@ -13,7 +13,7 @@ import h5py
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import blob_image, make_texture, write_bad_images, write_image
+from conftest import blob_image, describe, make_texture, write_bad_images, write_image
 
 from giftcli import __version__
 from giftcli.cli import cli
@@ -77,7 +77,8 @@ def test_extract_writes_hloc_layout(weights_env, random_weights_dir, image_dir, 
         feats = assert_valid_features(out, name, (image.shape[1], image.shape[0]))
         assert 0 < len(feats.keypoints) <= 40
         # What was stored is the model's description of the stored keypoints.
-        expected = model.describe(image, feats.keypoints, dtype=DTYPES[attrs["precision"]])
+        model.set_precision(DTYPES[attrs["precision"]])
+        expected = describe(model, image, feats.keypoints)
         np.testing.assert_allclose(feats.descriptors, expected, atol=1e-5)
 
 

@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from conftest import make_texture
+from conftest import describe, make_texture
 from test_invariance import rotate_clockwise
 
 from giftcli.features.descriptors import load_descriptor
@@ -79,9 +79,9 @@ def test_only_the_detector_window_reads_the_orientation(mode):
     image = make_texture(96, 128, seed=4)
     xy = np.array([[40.0, 30.0], [80.0, 50.0], [64.0, 48.0]])
     sizes, angles = np.array([3.0, 6.0, 4.0]), np.array([0.0, 30.0, 200.0])
-    base = model.describe(image, xy, sizes, angles)
-    turned = model.describe(image, xy, sizes, angles + 90.0)
-    larger = model.describe(image, xy, sizes * 4.0, angles)
+    base = describe(model, image, xy, sizes, angles)
+    turned = describe(model, image, xy, sizes, angles + 90.0)
+    larger = describe(model, image, xy, sizes * 4.0, angles)
 
     def moved(d):  # largest cosine distance to the base descriptors
         return float((1.0 - (d * base).sum(1)).max())

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from conftest import make_texture, rotate_clockwise
+from conftest import describe, make_texture, rotate_clockwise
 
 from giftcli.model.group_features import compute_group_features
 from giftcli.model.group_sampling import BLUR_KERNEL, BLUR_SIGMA, group_affine
@@ -100,15 +100,15 @@ def test_scaling_shifts_group_features(random_weights_dir, image, points):
 def test_gift_r_descriptor_rotation_invariant(random_weights_dir, image, points):
     """Proposition 1: gift-r descriptors survive 90/180/270-degree rotations."""
     model, _ = load_model("gift-r", directory=random_weights_dir)
-    desc = model.describe(image, points)
+    desc = describe(model, image, points)
     for k in (1, 2, 3):
-        rotated = model.describe(*rotate_clockwise(image, points, k))
+        rotated = describe(model, *rotate_clockwise(image, points, k))
         assert np.linalg.norm(rotated - desc, axis=1).max() < DESCRIPTOR_TOL
 
 
 def test_gift_descriptor_only_approximately_invariant(random_weights_dir, image, points):
     """Half-circle gift with zero padding is not exactly invariant: what gift-r fixes."""
     model, _ = load_model("gift", directory=random_weights_dir)
-    desc = model.describe(image, points)
-    rotated = model.describe(*rotate_clockwise(image, points, 1))
+    desc = describe(model, image, points)
+    rotated = describe(model, *rotate_clockwise(image, points, 1))
     assert np.linalg.norm(rotated - desc, axis=1).max() > 100 * DESCRIPTOR_TOL

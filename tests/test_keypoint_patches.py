@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from conftest import SHIPPED_WEIGHTS, make_texture, rotate_clockwise
+from conftest import SHIPPED_WEIGHTS, describe, make_texture, rotate_clockwise
 
 from giftcli.features.descriptors import load_descriptor
 from giftcli.model.descriptor_models import ModelSettings, build_model
@@ -97,7 +97,7 @@ def test_gift_xf_puts_its_patch_features_first_with_their_share(gift_xf: Path) -
     model, _ = load_model("gift-xf", directory=gift_xf)
     reading = model.settings.patch
     image = make_texture(161, 225, seed=3)
-    desc = model.describe(image, XY, SIZES, ANGLES)
+    desc = describe(model, image, XY, SIZES, ANGLES)
     assert desc.shape == (len(XY), model.dim) and model.dim == 64 + model.embedder.out_dim
     np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
     patches = patch_features(model.extractor, image, XY, SIZES, ANGLES, reading).numpy()
@@ -114,15 +114,15 @@ def test_gift_xf_descriptors_follow_a_90_degree_turn(gift_xf: Path) -> None:
     model, _ = load_model("gift-xf", directory=gift_xf)
     image = make_texture(161, 225, seed=3)
     image_t, xy_t = rotate_clockwise(image, XY, 1)
-    d0 = model.describe(image, XY, SIZES, ANGLES)
-    d1 = model.describe(image_t, xy_t, SIZES, (ANGLES + 90.0) % 360)
+    d0 = describe(model, image, XY, SIZES, ANGLES)
+    d1 = describe(model, image_t, xy_t, SIZES, (ANGLES + 90.0) % 360)
     cos = d0 @ d1.T
     others = np.where(np.eye(len(XY), dtype=bool), -np.inf, cos).max(1)
     assert np.diag(cos).min() > 0.99, np.diag(cos)
     assert others.max() < np.diag(cos).min() - 0.05, others  # measured 0.85-0.93
     upright, _ = load_model("gift-xf-s", directory=gift_xf)
-    u0 = upright.describe(image, XY, SIZES, ANGLES)
-    u1 = upright.describe(image, XY, SIZES, ANGLES + 90.0)
+    u0 = describe(upright, image, XY, SIZES, ANGLES)
+    u1 = describe(upright, image, XY, SIZES, ANGLES + 90.0)
     np.testing.assert_allclose(u0, u1, atol=1e-6)  # angles are not used
 
 
@@ -132,7 +132,7 @@ def test_gift_xf_s_reads_its_patch_backbone_and_the_whole_image(gift_xf: Path) -
     model, _ = load_model("gift-xf-s", directory=gift_xf)
     settings = model.settings
     image = make_texture(161, 225, seed=4)
-    desc = model.describe(image, XY, SIZES, ANGLES)
+    desc = describe(model, image, XY, SIZES, ANGLES)
     assert model.dim == 64 + 64 + model.embedder.out_dim == desc.shape[1]
     np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
     patches = patch_features(model.patch_extractor, image, XY, SIZES, None, settings.patch)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import make_texture
+from conftest import describe, make_texture
 
 from giftcli.model.group_features import compute_group_features, group_features_from_warps
 from giftcli.model.group_sampling import GIFT_GRID, warp_group
@@ -178,25 +178,25 @@ def test_gift_describe(random_weights_dir, texture):
     model, _ = load_model("gift", directory=random_weights_dir)
     rng = np.random.default_rng(0)
     kp = rng.uniform([0, 0], [texture.shape[1] - 1, texture.shape[0] - 1], (50, 2))
-    desc = model.describe(texture, kp)
+    desc = describe(model, texture, kp)
     assert desc.shape == (50, 128) and desc.dtype == np.float32
     np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
-    np.testing.assert_array_equal(model.describe(texture, kp), desc)  # deterministic
+    np.testing.assert_array_equal(describe(model, texture, kp), desc)  # deterministic
     # One point at a time gives the same descriptors (no batch effects).
-    np.testing.assert_allclose(model.describe(texture, kp[:1]), desc[:1], atol=1e-6)
+    np.testing.assert_allclose(describe(model, texture, kp[:1]), desc[:1], atol=1e-6)
     # Batched same-size warps and the reference's 25 batch-1 passes agree.
-    np.testing.assert_allclose(model.describe(texture, kp, batched=False), desc, atol=1e-5)
-    assert model.describe(texture, np.zeros((0, 2))).shape == (0, 128)
+    np.testing.assert_allclose(describe(model, texture, kp, batched=False), desc, atol=1e-5)
+    assert describe(model, texture, np.zeros((0, 2))).shape == (0, 128)
 
 
 def test_vcnn_describe(random_weights_dir, texture):
     model, _ = load_model("vcnn", directory=random_weights_dir)
     kp = np.array([[10.0, 20.0], [100.5, 50.25], [319.0, 239.0]])
-    desc = model.describe(texture, kp)
+    desc = describe(model, texture, kp)
     assert desc.shape == (3, 128) and desc.dtype == np.float32
     np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
-    np.testing.assert_array_equal(model.describe(texture, kp), desc)
-    assert model.describe(texture, np.zeros((0, 2))).shape == (0, 128)
+    np.testing.assert_array_equal(describe(model, texture, kp), desc)
+    assert describe(model, texture, np.zeros((0, 2))).shape == (0, 128)
 
 
 def test_group_features_layout(texture):

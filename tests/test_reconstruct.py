@@ -10,6 +10,7 @@ from conftest import centroid_near, has_only_colmap3_tables, pose_errors
 
 from giftcli.evaluation.ground_truth import pinhole, read_colmap_model
 from giftcli.evaluation.plane_scenes import TexturedQuad, look_at, render_view
+from giftcli.io.colmap.cameras import CameraOptions
 from giftcli.io.colmap.schema import ColmapError, read_schema
 from giftcli.sfm.colmap_import import import_colmap
 from giftcli.sfm.reconstruction import ReconstructionError, reconstruct
@@ -74,8 +75,7 @@ def test_reconstruction_registers_every_image_at_its_true_pose(
         features,
         matches,
         database,
-        intrinsics=intrinsics,
-        single_camera=not known_intrinsics,
+        cameras=CameraOptions(intrinsics=intrinsics, single=not known_intrinsics),
         schema=schema,
     )
     report = reconstruct(database, posed_scene / "images", tmp_path / "model", num_threads=2)

@@ -8,7 +8,7 @@ import threading
 import numpy as np
 import pytest
 import torch
-from conftest import torch_threads
+from conftest import describe, torch_threads
 
 from giftcli.features.detectors import DoGDetector
 from giftcli.model.descriptor_models import build_model
@@ -69,9 +69,9 @@ def test_descriptors_match_a_one_thread_run(name, texture, two_threads) -> None:
     torch.manual_seed(0)
     model = build_model(architecture(name)).eval()
     kps = DoGDetector(max_keypoints=300).detect(texture)
-    parallel = model.describe(texture, kps.xy, kps.sizes, kps.angles)
+    parallel = describe(model, texture, kps.xy, kps.sizes, kps.angles)
     torch.set_num_threads(1)
-    sequential = model.describe(texture, kps.xy, kps.sizes, kps.angles)
+    sequential = describe(model, texture, kps.xy, kps.sizes, kps.angles)
     assert parallel.shape == (len(kps.xy), model.dim) and len(kps.xy) > 100
     np.testing.assert_allclose(parallel, sequential, atol=1e-5)
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-from conftest import make_texture, torch_threads
+from conftest import describe, make_texture, torch_threads
 
 from giftcli.cli import cli
 from giftcli.model.precision import cpu_has_native_bf16
@@ -85,7 +85,7 @@ def test_train_writes_loadable_weights_and_provenance(
     assert len(log) == 1 + 4  # header + 2 + 2 steps (vcnn: 4 steps of one stage)
     rng = np.random.default_rng(0)
     img = make_texture(72, 96, seed=1)
-    desc = loaded.describe(img, rng.uniform(5, 60, (10, 2)))
+    desc = describe(loaded, img, rng.uniform(5, 60, (10, 2)))
     np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
 
 

@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+from conftest import describe
 
 from giftcli.data.synthetic_views import project_points
 from giftcli.model.group_sampling import GIFT_GRID, GroupGrid
@@ -263,11 +264,11 @@ def test_stage2_distances_are_those_of_the_descriptors_describe_writes(tmp_path,
     mining = (0.5, "random", torch.Generator().manual_seed(0))
     with torch.no_grad():
         d_pos2, _, _ = stage2_terms(
-            model, sample, 2.0, mining, np.random.default_rng(6), cfg, "cpu", torch.float32
+            model, sample, 2.0, mining, np.random.default_rng(6), cfg, "cpu"
         )
     det = simulate_detections(sample, cfg, np.random.default_rng(6))
     n = len(sample.points0)
-    e0 = model.describe(sample.image0, sample.points0, det.sizes0, det.angles0)
-    e1 = model.describe(sample.image1, sample.points1, det.sizes1[:n], det.angles1[:n])
+    e0 = describe(model, sample.image0, sample.points0, det.sizes0, det.angles0)
+    e1 = describe(model, sample.image1, sample.points1, det.sizes1[:n], det.angles1[:n])
     assert e0.shape[1] == 64 + 64 + 128
     np.testing.assert_allclose(d_pos2.numpy(), ((e0 - e1) ** 2).sum(1), atol=1e-4)

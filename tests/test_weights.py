@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import make_texture
+from conftest import describe, make_texture
 
 from giftcli.model.descriptor_models import build_model
 from giftcli.model.registry import architecture
@@ -56,7 +56,7 @@ def test_register_and_load_round_trip(tmp_path):
     for key, value in model.state_dict().items():
         torch.testing.assert_close(loaded.state_dict()[key], value, rtol=0, atol=0)
     image, kp = make_texture(64, 96), np.array([[30.0, 40.0], [70.0, 20.0]])
-    np.testing.assert_array_equal(loaded.describe(image, kp), model.eval().describe(image, kp))
+    np.testing.assert_array_equal(describe(loaded, image, kp), describe(model.eval(), image, kp))
 
 
 def test_a_centre_share_is_stored_and_loaded(tmp_path):
@@ -70,7 +70,7 @@ def test_a_centre_share_is_stored_and_loaded(tmp_path):
     loaded, _ = load_model("gift-dw", directory=tmp_path)
     assert loaded.settings == settings and loaded.dim == 32 + 128
     image, kp = make_texture(64, 96), np.array([[30.0, 40.0], [70.0, 20.0]])
-    np.testing.assert_array_equal(loaded.describe(image, kp), model.eval().describe(image, kp))
+    np.testing.assert_array_equal(describe(loaded, image, kp), describe(model.eval(), image, kp))
 
 
 def test_register_keeps_other_entries(tmp_path):

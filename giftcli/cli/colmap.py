@@ -67,6 +67,7 @@ def import_colmap(
 ) -> None:
     """FEATURES and MATCHES are the files of gift extract -o and gift match -o (or
     hloc's); their keypoints must agree (each matched pair stores their digests)."""
+    from ..io.colmap.cameras import CameraOptions
     from ..io.colmap.verification import VerificationOptions
     from ..sfm.colmap_import import import_colmap as run_import
 
@@ -79,9 +80,7 @@ def import_colmap(
         matches,
         database,
         image_dir,
-        camera_model=camera_model,
-        single_camera=single_camera,
-        intrinsics=intrinsics,
+        cameras=CameraOptions(camera_model, single_camera, intrinsics),
         pairs=pairs_path,
         verification=VerificationOptions(verify_max_error, min_inliers),
         overwrite=overwrite,

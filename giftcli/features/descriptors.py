@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from ..io.images import to_gray
-from ..model.descriptor_models import GROUP_KIND, GIFTModel, VCNNModel
+from ..model.descriptor_models import GROUP_KIND, GIFTModel, VCNNModel, model_inputs
 from ..model.networks import l2_normalize
 from ..model.precision import DTYPES, resolve_precision
 from ..model.registry import SIFT_PEER, XFEAT_PEER, descriptor_spec
@@ -50,6 +50,7 @@ class LearnedDescriptor:
         self.sha256 = sha256
         self.dim = model.dim
         self.precision = precision
+        model.set_precision(DTYPES[precision])
         settings = model.settings
         self.uses_orientation = settings.kind == GROUP_KIND and settings.window.follows_orientation(
             settings.grid
@@ -63,9 +64,20 @@ class LearnedDescriptor:
 
     def describe(self, image: np.ndarray, keypoints: Keypoints | np.ndarray) -> np.ndarray:
         """(H, W, 3) uint8 RGB image + keypoints (or (N, 2) positions) -> (N, D) float32."""
-        keypoints = as_keypoints(keypoints)
-        sizes, angles = (keypoints.sizes, keypoints.angles) if keypoints.measured else (None, None)
-        return self.model.describe(image, keypoints.xy, sizes, angles, dtype=DTYPES[self.precision])
+        return model_descriptors(self.model, image, keypoints)
+
+
+@torch.no_grad()
+def model_descriptors(
+    model: GIFTModel | VCNNModel, image: np.ndarray, keypoints: Keypoints | np.ndarray
+) -> np.ndarray:
+    """A learned model's forward on numpy input: (H, W, 3) uint8 RGB + keypoints (or
+    (N, 2) positions) -> (N, D) float32; measured sizes and angles place its group
+    windows and patches, in the precision the model was set to."""
+    keypoints = as_keypoints(keypoints)
+    placed = (keypoints.sizes, keypoints.angles) if keypoints.measured else (None, None)
+    out = model(*model_inputs(image, keypoints.xy, *placed))
+    return out.cpu().numpy().astype(np.float32)
 
 
 class SIFTDescriptor:

@@ -134,15 +134,61 @@ class ModelSettings:
         )
 
 
+def as_numpy(value: torch.Tensor | None) -> np.ndarray | None:
+    """A model input as the numpy array its OpenCV stages read (None stays None)."""
+    return None if value is None else value.detach().cpu().numpy()
+
+
+def model_inputs(
+    image: np.ndarray,
+    keypoints: np.ndarray,
+    sizes: np.ndarray | None = None,
+    angles: np.ndarray | None = None,
+) -> tuple[torch.Tensor | None, ...]:
+    """A numpy image and its keypoints (sizes, angles) as the tensors a model's
+    ``forward`` takes: (H, W, 3) uint8, (N, 2) float32, (N,), (N,)."""
+
+    def tensor(array: np.ndarray | None, dtype: type | None = None) -> torch.Tensor | None:
+        return None if array is None else torch.from_numpy(np.ascontiguousarray(array, dtype))
+
+    return tensor(image), tensor(keypoints, np.float32), tensor(sizes), tensor(angles)
+
+
+def trains(module: nn.Module) -> bool:
+    """Whether a pass through ``module`` now builds a graph for its weights (grad is on
+    and some of them take it); frozen backbones run without, their jobs in threads."""
+    return torch.is_grad_enabled() and any(p.requires_grad for p in module.parameters())
+
+
+@dataclass
+class PartFeatures:
+    """What a group model reads at N keypoints before :meth:`GIFTModel.join`: the patches'
+    features, the whole image's, and each keypoint's group window (the group CNNs'
+    input). Indexing takes the same keypoints of all three (as training mines them)."""
+
+    patch: torch.Tensor  # (N, Cp); Cp = 0 without a patch reading
+    image: torch.Tensor  # (N, Ci); Ci = 0 without an image share
+    window: torch.Tensor  # (N, C, S, R)
+
+    def __getitem__(self, index: slice | torch.Tensor) -> PartFeatures:
+        return PartFeatures(self.patch[index], self.image[index], self.window[index])
+
+
 class GIFTModel(nn.Module):
     """Vanilla CNN over the group warps, then the bilinear group embedder (after the
     backbone's features on keypoint patches, with a :class:`PatchReading`, and on the
-    whole image, with an ``image_share``)."""
+    whole image, with an ``image_share``).
+
+    The parts and their cosine shares: the patch (``patch.share``), the whole image
+    (``image_share``) and the group embedding (the rest), joined by :meth:`join`. The
+    compute precision is :attr:`compute_dtype`, set once by :meth:`set_precision`.
+    """
 
     def __init__(self, settings: ModelSettings) -> None:
         super().__init__()
         self.settings = settings
         self.grid = settings.grid
+        self.compute_dtype = torch.float32
         self.extractor = (
             XFeatBackbone()
             if settings.backbone == XFEAT
@@ -163,18 +209,58 @@ class GIFTModel(nn.Module):
         image_dim = self.extractor.out_channels if settings.image_share else 0
         self.dim = patch_dim + image_dim + self.embedder.out_dim
 
+    def set_precision(self, dtype: torch.dtype) -> GIFTModel:
+        """Compute in ``dtype`` (float32 or bfloat16) from now on; descriptors stay float32."""
+        self.compute_dtype = dtype
+        return self
+
+    def forward(
+        self,
+        image: torch.Tensor,
+        keypoints: torch.Tensor,
+        sizes: torch.Tensor | None = None,
+        angles: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """(H, W, 3) uint8 RGB + (N, 2) keypoints -> (N, D) float32 unit descriptors.
+
+        ``sizes``/``angles`` (OpenCV's keypoint diameter and angle) place the
+        ``detector`` group windows and the keypoint patches (a keypoint without a
+        measured size gets the window's reference size). Differentiable in the weights
+        that require grad when grad is enabled; without grad the group CNNs run in
+        thread jobs over chunks of keypoints.
+        """
+        parts = self.read_parts(image, keypoints, sizes, angles)
+        return self.join(parts, in_jobs=not torch.is_grad_enabled())
+
+    def read_parts(
+        self,
+        image: torch.Tensor,
+        keypoints: torch.Tensor,
+        sizes: torch.Tensor | None = None,
+        angles: torch.Tensor | None = None,
+        batched: bool = True,
+    ) -> PartFeatures:
+        """Every part's features at the keypoints, not yet joined (the arguments as for
+        :meth:`forward`; ``batched``: the warps in batches, else one by one)."""
+        image_np, xy = as_numpy(image), as_numpy(keypoints)
+        sizes_np, angles_np = as_numpy(sizes), as_numpy(angles)
+        with torch.set_grad_enabled(trains(self.extractor)):
+            window = self.window_features(image_np, xy, sizes_np, angles_np, batched)
+        return PartFeatures(
+            self.patch_part(image_np, xy, sizes_np, angles_np),
+            self.image_part(image_np, xy),
+            window.to(self.compute_dtype),
+        )
+
     def window_features(
         self,
         image: np.ndarray,
         keypoints: np.ndarray,
-        sizes: np.ndarray | None = None,
-        angles: np.ndarray | None = None,
+        sizes: np.ndarray | None,
+        angles: np.ndarray | None,
         batched: bool = True,
-        dtype: torch.dtype = torch.float32,
-        grad: bool = False,
     ) -> torch.Tensor:
-        """(N, C, S, R) float32 group features of each keypoint's window (with ``grad``,
-        differentiable in the backbone's trainable weights: ``tuned_blocks``)."""
+        """(N, C, S, R) float32 group features of each keypoint's window."""
         device = next(self.parameters()).device
         window = self.settings.window
         grid = window.sample_grid(self.grid)
@@ -182,10 +268,10 @@ class GIFTModel(nn.Module):
             height, width = image.shape[:2]
             depth = usable_depth(width, height, grid, self.extractor.stride)
             grid = replace(grid, num_scales=max(depth, window.span(self.grid)))
-        with torch.set_grad_enabled(grad):
-            gfeats = compute_group_features(
-                self.extractor, image, keypoints, grid, device, batched=batched, dtype=dtype
-            )
+        dtype = self.compute_dtype
+        gfeats = compute_group_features(
+            self.extractor, image, keypoints, grid, device, batched, dtype
+        )
         if window.mode == "fixed":
             return gfeats
         scale_start, rot_start = window_starts(
@@ -199,42 +285,15 @@ class GIFTModel(nn.Module):
             window.scale_substeps,
         )
 
-    @torch.no_grad()
-    def describe(
-        self,
-        image: np.ndarray,
-        keypoints: np.ndarray,
-        sizes: np.ndarray | None = None,
-        angles: np.ndarray | None = None,
-        batched: bool = True,
-        dtype: torch.dtype = torch.float32,
-    ) -> np.ndarray:
-        """(H, W, 3) uint8 RGB + (N, 2) keypoints -> (N, D) float32 unit descriptors.
-
-        ``sizes``/``angles`` (OpenCV's keypoint diameter and angle) place the
-        ``detector`` group windows and the keypoint patches (a keypoint without a
-        measured size gets the window's reference size); ``dtype`` is the compute
-        precision.
-        """
-        gfeats = self.window_features(image, keypoints, sizes, angles, batched, dtype)
-        device = gfeats.device
-        chunk = min(KEYPOINT_CHUNK, max(1, -(-len(gfeats) // job_slots(device))))
-        chunks = map_jobs(lambda c: self.embedder(c.to(dtype)), gfeats.split(chunk), device)
-        out = torch.cat(chunks) if chunks else gfeats.new_zeros(0, self.embedder.out_dim)
-        patches = self.patch_part(image, keypoints, sizes, angles)
-        whole = self.image_part(image, keypoints)
-        return self.join(patches, whole, out).cpu().numpy().astype(np.float32)
-
     def patch_part(
         self,
         image: np.ndarray,
         keypoints: np.ndarray,
         sizes: np.ndarray | None,
         angles: np.ndarray | None,
-        grad: bool = False,
     ) -> torch.Tensor:
-        """(N, C) features on keypoint patches; (N, 0) without a patch reading. With
-        ``grad``, differentiable in the backbone's trainable weights (``tuned_blocks``).
+        """(N, C) features on keypoint patches; (N, 0) without a patch reading;
+        differentiable in the patch backbone's weights that take grad.
 
         A keypoint without a measured size gets the window's reference size; patches turn
         with the detected angles iff the rotation window follows them.
@@ -248,7 +307,9 @@ class GIFTModel(nn.Module):
             diameters = np.where(sizes > 0, sizes, diameters)
         turned = angles if self.patches_turn else None
         backbone = self.patch_extractor or self.extractor
-        return patch_features(backbone, image, keypoints, diameters, turned, reading, grad)
+        return patch_features(
+            backbone, image, keypoints, diameters, turned, reading, trains(backbone)
+        )
 
     @property
     def patches_turn(self) -> bool:
@@ -266,18 +327,25 @@ class GIFTModel(nn.Module):
             return torch.zeros(0, self.extractor.out_channels, device=device)
         return image_descriptors(self.extractor.net, image, keypoints)
 
-    def join(
-        self, patches: torch.Tensor, whole: torch.Tensor, embedded: torch.Tensor
-    ) -> torch.Tensor:
-        """The descriptor: :meth:`patch_part` and :meth:`image_part` features before the
-        embedder's output, at their cosine shares (the embedding has the rest)."""
-        patch_share = self.settings.patch.share if patches.shape[1] else 0.0
+    def join(self, parts: PartFeatures, in_jobs: bool = False) -> torch.Tensor:
+        """The descriptor: the patch and image features before the group embedding of
+        the windows, at their cosine shares (the embedding has the rest). ``in_jobs``
+        embeds chunks of keypoints in thread jobs (inference)."""
+        window = parts.window
+        if in_jobs:
+            device = window.device
+            chunk = min(KEYPOINT_CHUNK, max(1, -(-len(window) // job_slots(device))))
+            chunks = map_jobs(self.embedder, window.split(chunk), device)
+            embedded = torch.cat(chunks) if chunks else window.new_zeros(0, self.embedder.out_dim)
+        else:
+            embedded = self.embedder(window)
+        patch_share = self.settings.patch.share if parts.patch.shape[1] else 0.0
         image_share = self.settings.image_share
         if not patch_share and not image_share:
             return embedded
         rest = 1.0 - patch_share - image_share
-        parts = [patch_share**0.5 * patches, image_share**0.5 * whole, rest**0.5 * embedded]
-        return torch.cat(parts, dim=1)
+        shares = [patch_share**0.5 * parts.patch, image_share**0.5 * parts.image]
+        return torch.cat([*shares, rest**0.5 * embedded], dim=1)
 
 
 class VCNNModel(nn.Module):
@@ -286,22 +354,29 @@ class VCNNModel(nn.Module):
     def __init__(self, settings: ModelSettings) -> None:
         super().__init__()
         self.settings = settings
+        self.compute_dtype = torch.float32
         self.extractor = VanillaCNN(settings.cnn_channels, settings.cnn_pool_after)
         self.dim = self.extractor.out_channels
 
-    def describe(
-        self,
-        image: np.ndarray,
-        keypoints: np.ndarray,
-        sizes: np.ndarray | None = None,
-        angles: np.ndarray | None = None,
-        dtype: torch.dtype = torch.float32,
-    ) -> np.ndarray:
-        """(H, W, 3) uint8 RGB + (N, 2) keypoints -> (N, D) float32 unit descriptors.
+    def set_precision(self, dtype: torch.dtype) -> VCNNModel:
+        """Compute in ``dtype`` (float32 or bfloat16) from now on; descriptors stay float32."""
+        self.compute_dtype = dtype
+        return self
 
-        ``sizes``/``angles`` are accepted for a uniform interface and not used.
-        """
-        return describe_with_cnn(self.extractor, image, keypoints, dtype)
+    def forward(
+        self,
+        image: torch.Tensor,
+        keypoints: torch.Tensor,
+        sizes: torch.Tensor | None = None,
+        angles: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """(H, W, 3) uint8 RGB + (N, 2) keypoints -> (N, D) float32 unit descriptors
+        (``sizes``/``angles`` are accepted for a uniform interface and not used)."""
+        if len(keypoints) == 0:
+            return torch.zeros(0, self.dim, device=next(self.parameters()).device)
+        return cnn_descriptors(
+            self.extractor, as_numpy(image), as_numpy(keypoints), self.compute_dtype
+        )
 
 
 def cnn_descriptors(
@@ -313,16 +388,6 @@ def cnn_descriptors(
     fmap = cnn(normalize_image(batch, dtype))
     pts = torch.as_tensor(np.asarray(keypoints), dtype=torch.float32, device=device)
     return l2_normalize(sample_feature_map(fmap, pts[None], cnn.stride)[0])
-
-
-@torch.no_grad()
-def describe_with_cnn(
-    cnn: VanillaCNN, image: np.ndarray, keypoints: np.ndarray, dtype: torch.dtype = torch.float32
-) -> np.ndarray:
-    """:func:`cnn_descriptors` as float32 numpy, for inference; empty input -> (0, C)."""
-    if len(keypoints) == 0:
-        return np.zeros((0, cnn.out_channels), np.float32)
-    return cnn_descriptors(cnn, image, keypoints, dtype).cpu().numpy().astype(np.float32)
 
 
 def build_model(settings: ModelSettings) -> GIFTModel | VCNNModel:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.colmap.cameras import DEFAULT_CAMERA_MODEL, cameras_for
+from ..io.colmap.cameras import CameraOptions, cameras_for
 from ..io.colmap.database import (
     to_colmap_keypoints,
     write_camera_and_rig,
@@ -57,15 +57,14 @@ def import_colmap(
     database: Path,
     image_dir: Path | None = None,
     *,
-    camera_model: str = DEFAULT_CAMERA_MODEL,
-    single_camera: bool = False,
-    intrinsics: Path | None = None,
+    cameras: CameraOptions = CameraOptions(),
     pairs: Path | None = None,
     verification: VerificationOptions = VerificationOptions(),
     overwrite: bool = False,
     schema: int | None = None,
 ) -> ImportReport:
-    """Write features and matches into a new COLMAP database, then verify the pairs.
+    """Write features and matches into a new COLMAP database, then verify the pairs;
+    returns what was written, with the ``database``.
 
     Everything is checked first; the database is built under a temporary name and
     renamed when complete, so a failure leaves no (or the old) database behind.
@@ -74,16 +73,12 @@ def import_colmap(
         features, matches: hloc-layout files written by ``gift extract`` / ``gift match``.
         database: the database to create.
         image_dir: the images, for EXIF focal lengths (optional).
-        camera_model: COLMAP model of the cameras made from image sizes.
-        single_camera: one camera for all images (they must share one size).
-        intrinsics: known cameras (:func:`read_intrinsics`); they override the others.
+        cameras: how the cameras are made: their model, one for all images (they must
+            share one size), known ones that override the others.
         pairs: a pairs file: import those pairs (default: every pair in ``matches``).
         overwrite: replace an existing database.
         schema: 3 (COLMAP 3.x's tables, the default) or 4 (pycolmap 4.x's); see
             :mod:`giftcli.io.colmap.schema`.
-
-    Returns:
-        What was written, with the ``database``.
 
     Raises:
         ColmapError, MatchInputError: bad or inconsistent input (nothing written).
@@ -91,9 +86,7 @@ def import_colmap(
     import pycolmap
 
     database = Path(database)
-    schema = resolve_schema(
-        database, schema or DEFAULT_SCHEMA, overwrite=True
-    )  # a new database: checks the choice
+    schema = resolve_schema(database, schema or DEFAULT_SCHEMA, overwrite=True)  # a new one
     prepare_output(database)
     if database.exists() and not overwrite:
         raise ColmapError(f"{database}: already exists; pass --overwrite to replace it")
@@ -115,7 +108,7 @@ def import_colmap(
         for pair in pair_list
     }
     keypoints = {name: to_colmap_keypoints(xy) for name, xy in points.items()}
-    cameras = cameras_for(features, sizes, image_dir, camera_model, single_camera, intrinsics)
+    image_cameras = cameras_for(features, sizes, image_dir, cameras)
 
     tmp = temporary_path(database)
     remove_stale_temporaries(database)  # those of killed runs, and a failed one of ours
@@ -124,7 +117,7 @@ def import_colmap(
             written: dict[int, tuple[int, int]] = {}
             ids = {}
             for name in names:
-                camera = cameras[name]
+                camera = image_cameras[name]
                 if id(camera) not in written:
                     written[id(camera)] = write_camera_and_rig(db, camera)
                 ids[name] = write_image_and_frame(db, name, *written[id(camera)])

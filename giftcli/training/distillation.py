@@ -119,13 +119,9 @@ def distillation_loss(
         angles0 = (kp.angles + rng.normal(0.0, SOURCE_JITTER[1], n)) % 360.0
         angles1 = (kp.angles + turn + rng.normal(0.0, VIEW_JITTER[1], n)) % 360.0
         angles0, angles1 = angles0.astype(np.float32), angles1[inside].astype(np.float32)
-    f0 = model.patch_part(item.image, kp.xy, sizes0.astype(np.float32), angles0, grad=True)
+    f0 = model.patch_part(item.image, kp.xy, sizes0.astype(np.float32), angles0)
     f1 = model.patch_part(
-        view,
-        xy1[inside].astype(np.float32),
-        sizes1[inside].astype(np.float32),
-        angles1,
-        grad=True,
+        view, xy1[inside].astype(np.float32), sizes1[inside].astype(np.float32), angles1
     )
     targets = item.targets.to(f0.device).t()
     loss = F.cross_entropy(f0 @ targets / TEMPERATURE, torch.arange(n, device=f0.device))

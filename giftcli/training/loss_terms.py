@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..model.descriptor_models import GIFTModel, VCNNModel, cnn_descriptors
+from ..model.descriptor_models import GIFTModel, VCNNModel, model_inputs
 from ..model.group_features import group_features_from_warps
 from ..model.group_sampling import GroupGrid, warp_group
 from ..model.networks import VanillaCNN
@@ -102,7 +102,6 @@ def stage2_terms(
     side_rng: np.random.Generator,
     config: SampleConfig,
     device,
-    dtype,
 ):
     """Descriptor triplet terms on whole descriptors (keypoint patches and the image part
     included);
@@ -114,25 +113,17 @@ def stage2_terms(
         det = simulate_detections(sample, config, side_rng)
         sizes0, angles0, sizes1, angles1 = det.sizes0, det.angles0, det.sizes1, det.angles1
     points1 = np.concatenate([sample.points1, sample.grid1])
-    grad = bool(model.settings.tuned_blocks)
-    g0 = model.window_features(
-        sample.image0, sample.points0, sizes0, angles0, dtype=dtype, grad=grad
-    )
-    g1 = model.window_features(sample.image1, points1, sizes1, angles1, dtype=dtype, grad=grad)
-    g0, g1 = g0.to(dtype), g1.to(dtype)
-    p0 = model.patch_part(sample.image0, sample.points0, sizes0, angles0, grad)
-    p1 = model.patch_part(sample.image1, points1, sizes1, angles1, grad)
-    w0 = model.image_part(sample.image0, sample.points0)
-    w1 = model.image_part(sample.image1, points1)
+    parts0 = model.read_parts(*model_inputs(sample.image0, sample.points0, sizes0, angles0))
+    parts1 = model.read_parts(*model_inputs(sample.image1, points1, sizes1, angles1))
     with torch.no_grad():
-        cand = model.join(p1[n:], w1[n:], model.embedder(g1[n:]))
-    e0 = model.join(p0, w0, model.embedder(g0))
-    e1 = model.join(p1[:n], w1[:n], model.embedder(g1[:n]))
+        cand = model.join(parts1[n:])
+    e0 = model.join(parts0)
+    e1 = model.join(parts1[:n])
     return descriptor_terms(
         e0,
         e1,
         cand,
-        lambda sel: model.join(p1[n:][sel], w1[n:][sel], model.embedder(g1[n:][sel])),
+        lambda sel: model.join(parts1[n:][sel]),
         sample,
         radius,
         mining,
@@ -140,12 +131,10 @@ def stage2_terms(
     )
 
 
-def vcnn_terms(model: VCNNModel, sample: TrainingSample, radius, mining, device, dtype):
+def vcnn_terms(model: VCNNModel, sample: TrainingSample, radius, mining, device):
     n = len(sample.points0)
-    e0 = cnn_descriptors(model.extractor, sample.image0, sample.points0, dtype)
-    both = cnn_descriptors(
-        model.extractor, sample.image1, np.concatenate([sample.points1, sample.grid1]), dtype
-    )
+    e0 = model(*model_inputs(sample.image0, sample.points0))
+    both = model(*model_inputs(sample.image1, np.concatenate([sample.points1, sample.grid1])))
     e1, cand = both[:n], both[n:]
     return descriptor_terms(
         e0, e1, cand.detach(), lambda sel: cand[sel], sample, radius, mining, device

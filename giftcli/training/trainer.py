@@ -27,12 +27,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..features.descriptors import model_descriptors
 from ..model.descriptor_models import (
     GROUP_KIND,
     PLAIN_KIND,
     VCNNModel,
     build_model,
-    describe_with_cnn,
+    cnn_descriptors,
 )
 from ..model.group_sampling import GIFT_GRID
 from ..model.precision import DTYPES
@@ -191,11 +192,11 @@ class Trainer:
 
         return step_loss
 
-    def _describer(self, model, dtype: torch.dtype):
+    def _describer(self, model):
         """What validation reads of a model being trained: its descriptors as shipped."""
-        return lambda img, kp: model.describe(img, kp.xy, kp.sizes, kp.angles, dtype=dtype)
+        return lambda img, kp: model_descriptors(model, img, kp)
 
-    def _vcnn_stage(self, model: VCNNModel, dtype: torch.dtype) -> Stage:
+    def _vcnn_stage(self, model: VCNNModel) -> Stage:
         """The baseline's one stage: the whole CNN on the descriptor loss, as many steps
         as GIFT's two stages."""
         cfg = self.config
@@ -205,9 +206,9 @@ class Trainer:
             model.parameters(),
             cfg.stage1_steps + cfg.stage2_steps,
             self._triplet_steps(
-                PLAIN_KIND, lambda s, r, m, _: vcnn_terms(model, s, r, m, self.device, dtype)
+                PLAIN_KIND, lambda s, r, m, _: vcnn_terms(model, s, r, m, self.device)
             ),
-            lambda img, kp: describe_with_cnn(model.extractor, img, kp.xy, dtype),
+            self._describer(model),
         )
 
     def _stage1(self, model, dtype: torch.dtype) -> Stage:
@@ -222,10 +223,10 @@ class Trainer:
                 "stage1",
                 lambda s, r, m, _: stage1_terms(extractor, s, GIFT_GRID, r, m, self.device, dtype),
             ),
-            lambda img, kp: describe_with_cnn(extractor, img, kp.xy, dtype),
+            torch.no_grad()(lambda img, kp: cnn_descriptors(extractor, img, kp.xy, dtype).numpy()),
         )
 
-    def _stage2(self, model, dtype: torch.dtype) -> Stage:
+    def _stage2(self, model) -> Stage:
         """Stage 2: the group CNNs (and any tuned backbone blocks) on the descriptor loss."""
         cfg = self.config
         trained, params = model.embedder, [{"params": list(model.embedder.parameters())}]
@@ -250,14 +251,12 @@ class Trainer:
             cfg.stage2_steps,
             self._triplet_steps(
                 "stage2",
-                lambda s, r, m, side: stage2_terms(
-                    model, s, r, m, side, cfg.sample, self.device, dtype
-                ),
+                lambda s, r, m, side: stage2_terms(model, s, r, m, side, cfg.sample, self.device),
             ),
-            self._describer(model, dtype),
+            self._describer(model),
         )
 
-    def _distillation_stage(self, model, dtype: torch.dtype) -> Stage:
+    def _distillation_stage(self, model) -> Stage:
         """Distillation: the patch backbone's blocks (from the ``stage2_from`` file's where
         it has them), the rest of the model frozen."""
         cfg = self.config
@@ -279,7 +278,7 @@ class Trainer:
             trained.parameters(),
             cfg.distill_steps,
             self._distillation_steps(model),
-            self._describer(model, dtype),
+            self._describer(model),
             lr_at=lambda step, total: cfg.distill_lr,
         )
 
@@ -332,27 +331,27 @@ class Trainer:
         trained_settings = self.settings
         if cfg.loss_on == "embedding" and self.settings.kind == GROUP_KIND:
             trained_settings = replace(self.settings, centre_share=0.0, patch=None, image_share=0.0)
-        model = build_model(trained_settings).to(self.device)
-        published = load_xfeat_state() if self.settings.pretrained_backbone else None
         dtype = DTYPES[cfg.precision]
+        model = build_model(trained_settings).to(self.device).set_precision(dtype)
+        published = load_xfeat_state() if self.settings.pretrained_backbone else None
         config_text = json.dumps(cfg.to_dict(), indent=2)
         data_text = "\n".join(str(p) for p in self.image_paths) + "\n"
         self.run.start(config_text, data_text, resume)
         t0 = time.time()
         scores: dict[str, float | None] = {}
         if isinstance(model, VCNNModel):
-            scores[PLAIN_KIND] = self.stages.run_stage(self._vcnn_stage(model, dtype), resume)
+            scores[PLAIN_KIND] = self.stages.run_stage(self._vcnn_stage(model), resume)
         else:
             stage1 = self._backbone(model, published, dtype, resume)
             if published is None and self.stage1_from is None:  # stage 1 ran
                 scores["stage1"] = stage1
             if self.stage2_from is not None:
                 self._start_stage2_from(model)
-            scores["stage2"] = self.stages.run_stage(self._stage2(model, dtype), resume)
+            scores["stage2"] = self.stages.run_stage(self._stage2(model), resume)
         if trained_settings is not self.settings:
-            model = self._read_as_architecture(model, published)
+            model = self._read_as_architecture(model, published).set_precision(dtype)
         if cfg.distill_steps:
-            stage = self._distillation_stage(model, dtype)
+            stage = self._distillation_stage(model)
             scores["distill"] = self.stages.run_stage(stage, resume)
         model.eval()
         return self._register(model, output, scores, time.time() - t0)

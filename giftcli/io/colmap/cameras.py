@@ -99,11 +99,10 @@ def cameras_for(
     features: Path,
     sizes: dict[str, tuple[int, int]],
     image_dir: Path | None,
-    camera_model: str,
-    single_camera: bool,
-    intrinsics: Path | None,
+    options: CameraOptions,
 ) -> dict:
     """``{name: camera}``; images sharing one camera object share one database camera."""
+    intrinsics, camera_model = options.intrinsics, options.model
     known = read_intrinsics(intrinsics) if intrinsics is not None else {}
     unknown = sorted(set(known) - set(sizes))
     if unknown:
@@ -114,7 +113,7 @@ def cameras_for(
                 f"{intrinsics}: {name} is {camera.width}x{camera.height} there, "
                 f"but {sizes[name][0]}x{sizes[name][1]} in {features}"
             )
-    if single_camera:
+    if options.single:
         distinct = sorted({f"{w}x{h}" for w, h in sizes.values()})
         if len(distinct) > 1:
             raise ColmapError(
