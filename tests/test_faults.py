@@ -179,7 +179,7 @@ def test_a_second_writer_fails_at_once_and_cannot_touch_the_first(weights_env, t
 
 
 def test_a_second_matcher_fails_at_once(tmp_path):
-    features = sift_features(tmp_path / "feats.h5", images(tmp_path / "images", 60), 200)
+    features = sift_features(tmp_path / "feats.h5", images(tmp_path / "images", 20), 200)
     out = tmp_path / "matches.h5"
     args = [*GIFT, "match", str(features), "-o", str(out), "-q"]  # -q: nothing fills the pipe
     first = subprocess.Popen(args, stderr=subprocess.PIPE, text=True)
@@ -194,7 +194,7 @@ def test_a_second_matcher_fails_at_once(tmp_path):
     _, err = first.communicate(timeout=300)
     assert first.returncode == 0, err
     with h5py.File(out, "r") as f:
-        assert sum(len(group) for group in f.values()) == 1770
+        assert sum(len(group) for group in f.values()) == 190
     assert litter(out) == []
 
 

@@ -180,7 +180,7 @@ def test_from_images_to_a_model_and_pose_errors(posed_scene, tmp_path):
     result = gift("viz", "matches", images, feats, matches, "view01.png", "view02.png", "-o",
                   picture)  # fmt: skip
     assert "inliers" in result.output
-    assert cv2.imread(str(picture)).shape == (240, 320 + 10 + 320, 3)
+    assert cv2.imread(str(picture)).shape == (LABEL_HEIGHT + 240, 320 + 10 + 320, 3)
     gift("viz", "keypoints", images, feats, "view00.png", "-o", tmp_path / "k.png")
     assert cv2.imread(str(tmp_path / "k.png")).shape == (240, 320, 3)
 
