@@ -17,7 +17,8 @@ three describes in turn round by round (a single row drifts over a run on a shar
 machine). The CNN's FLOPs are counted from its layer shapes. Weights are seeded random
 ones (XFeat's are the published ones): speed does not depend on them.
 Then the folder throughput: whole ``gift extract`` processes (start-up included) over
-``--folder-images`` 480x360 photos from data/ for gift fp32, gift bf16 and sift.
+``--folder-images`` 480x360 photos from data/ for the default descriptor, XFeat (at the
+DoG keypoints and at its own) and SIFT.
 
 Timings are wall-clock on a possibly shared machine: the load average is printed with
 them. docs/performance.md records a run.
@@ -50,6 +51,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from giftcli.features.descriptors import XFeatDescriptor, model_descriptors
 from giftcli.features.detectors import DoGDetector, XFeatDetector
+from giftcli.features.presets import DEFAULT_SETTINGS
 from giftcli.io.images import read_image, to_gray
 from giftcli.model import fused_norm
 from giftcli.model.descriptor_models import build_model
@@ -59,6 +61,7 @@ from giftcli.model.networks import InstanceNorm, VanillaCNN, l2_normalize, norma
 from giftcli.model.precision import cpu_has_native_bf16
 from giftcli.model.registry import architecture
 from giftcli.model.weights import load_xfeat_net, load_xfeat_state
+from giftcli.model.xfeat import XFEAT
 from giftcli.runtime.thread_jobs import in_order
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -213,11 +216,12 @@ def folder_throughput(images: int, threads: int) -> dict[str, float]:
             cv2.imwrite(str(folder / f"{i:03d}.jpg"), cv2.cvtColor(photo, cv2.COLOR_RGB2BGR))
         env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
         for label, options in (
-            ("gift fp32", ["--descriptor", "gift", "--precision", "fp32"]),
-            ("gift bf16", ["--descriptor", "gift", "--precision", "bf16"]),
+            (f"{DEFAULT_SETTINGS.descriptor} (the default)", []),
+            ("xfeat, at the DoG keypoints", ["--descriptor", XFEAT]),
+            ("xfeat, its own keypoints", ["--preset", f"{XFEAT}-{XFEAT}-4k"]),
             ("sift", ["--descriptor", "sift"]),
         ):
-            out = Path(tmp) / f"{label.replace(' ', '-')}.h5"
+            out = Path(tmp) / f"{len(rates)}.h5"
             command = [sys.executable, "-m", "giftcli", "extract", str(folder), "-o", str(out)]
             start = time.perf_counter()
             subprocess.run(

@@ -17,6 +17,7 @@ from click.testing import CliRunner
 from conftest import has_only_colmap3_tables
 
 from giftcli.cli import cli
+from giftcli.evaluation.pictures import LABEL_HEIGHT
 from giftcli.features.presets import DEFAULT_PRESET, DEFAULT_SETTINGS, PRESETS
 from giftcli.io.h5_reading import read_attrs
 from giftcli.io.matches_file import read_matches
