@@ -118,7 +118,9 @@ def _reconstruct(database: Path, image_dir: Path, output: Path, **options: objec
 @click.command()
 @click.argument("database_argument", metavar="[DATABASE]", type=existing_file, required=False)
 @click.option(
-    "--database", type=existing_file, help="COLMAP database with verified pairs (import-colmap)"
+    "--database",
+    type=existing_file,
+    help="COLMAP database with verified pairs (import-colmap)  [required]",
 )
 @click.option("--image-dir", type=existing_dir, required=True, help="the images")
 @output_dir_option("folder for the model (the largest one COLMAP's mapper makes)")

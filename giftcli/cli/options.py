@@ -117,11 +117,12 @@ def camera_options(command: Callable) -> Callable:
 
 
 def output_dir_option(help: str) -> Callable:
-    """``--output-dir``, with ``-o/--output`` as its old spelling."""
+    """``--output-dir`` (required: the command checks it, :func:`required`), with
+    ``-o/--output`` as its old spelling."""
 
     def decorate(command: Callable) -> Callable:
         command = renamed("-o/--output", "--output-dir", type=output_dir)(command)
-        return click.option("--output-dir", type=output_dir, help=help)(command)
+        return click.option("--output-dir", type=output_dir, help=f"{help}  [required]")(command)
 
     return decorate
 
