@@ -337,7 +337,7 @@ def main() -> None:
         lambda: sift.detectAndCompute(gray, None), args.repeats
     )
     describes = {
-        name: functools.partial(model.describe, image, dog.xy, dog.sizes, dog.angles)
+        name: functools.partial(model_descriptors, model, image, dog)
         for name, model in (
             ("gift-dw", windowed),
             ("gift-xf", on_xfeat),
