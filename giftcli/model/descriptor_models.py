@@ -174,7 +174,21 @@ class PartFeatures:
         return PartFeatures(self.patch[index], self.image[index], self.window[index])
 
 
-class GIFTModel(nn.Module):
+class LearnedModel(nn.Module):
+    """What every learned model has: its settings and one compute precision."""
+
+    def __init__(self, settings: ModelSettings) -> None:
+        super().__init__()
+        self.settings = settings
+        self.compute_dtype = torch.float32
+
+    def set_precision(self, dtype: torch.dtype) -> LearnedModel:
+        """Compute in ``dtype`` (float32 or bfloat16) from now on; descriptors stay float32."""
+        self.compute_dtype = dtype
+        return self
+
+
+class GIFTModel(LearnedModel):
     """Vanilla CNN over the group warps, then the bilinear group embedder (after the
     backbone's features on keypoint patches, with a :class:`PatchReading`, and on the
     whole image, with an ``image_share``).
@@ -185,10 +199,8 @@ class GIFTModel(nn.Module):
     """
 
     def __init__(self, settings: ModelSettings) -> None:
-        super().__init__()
-        self.settings = settings
+        super().__init__(settings)
         self.grid = settings.grid
-        self.compute_dtype = torch.float32
         self.extractor = (
             XFeatBackbone()
             if settings.backbone == XFEAT
@@ -208,11 +220,6 @@ class GIFTModel(nn.Module):
         patch_dim = self.extractor.out_channels if settings.patch else 0
         image_dim = self.extractor.out_channels if settings.image_share else 0
         self.dim = patch_dim + image_dim + self.embedder.out_dim
-
-    def set_precision(self, dtype: torch.dtype) -> GIFTModel:
-        """Compute in ``dtype`` (float32 or bfloat16) from now on; descriptors stay float32."""
-        self.compute_dtype = dtype
-        return self
 
     def forward(
         self,
@@ -348,20 +355,13 @@ class GIFTModel(nn.Module):
         return torch.cat([*shares, rest**0.5 * embedded], dim=1)
 
 
-class VCNNModel(nn.Module):
+class VCNNModel(LearnedModel):
     """The paper's VCNN baseline: one CNN pass, descriptors read off its feature map."""
 
     def __init__(self, settings: ModelSettings) -> None:
-        super().__init__()
-        self.settings = settings
-        self.compute_dtype = torch.float32
+        super().__init__(settings)
         self.extractor = VanillaCNN(settings.cnn_channels, settings.cnn_pool_after)
         self.dim = self.extractor.out_channels
-
-    def set_precision(self, dtype: torch.dtype) -> VCNNModel:
-        """Compute in ``dtype`` (float32 or bfloat16) from now on; descriptors stay float32."""
-        self.compute_dtype = dtype
-        return self
 
     def forward(
         self,

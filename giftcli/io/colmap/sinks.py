@@ -256,30 +256,6 @@ class ColmapMatchSink:
             for (name0, name1), matches0, scores0 in iter_matches0(source, todo):
                 self.put(name0, name1, matches0, scores0)
 
-    def _camera_for(self, name: str, width: int, height: int) -> tuple[int, int]:
-        """(camera_id, rig_id) for a new image: the single camera, or a new one."""
-        size = (int(width), int(height))
-        if self.shared is not None:
-            camera_id, rig_id, shared_size = self.shared
-            if size != shared_size:
-                raise ColmapError(
-                    f"{self.path}: --single-camera needs one image size; {name} is "
-                    f"{size[0]}x{size[1]}, the camera {shared_size[0]}x{shared_size[1]}"
-                )
-            return camera_id, rig_id
-        camera = self.known.get(name)
-        if camera is not None and (camera.width, camera.height) != size:
-            raise ColmapError(
-                f"{self.cameras.intrinsics}: {name} is {camera.width}x{camera.height} there, "
-                f"but the image is {size[0]}x{size[1]}"
-            )
-        if camera is None:
-            camera = camera_from_image_size(*size, self.cameras.model, self.image_dir / name)
-        ids = write_camera_and_rig(self.db, camera)
-        if self.cameras.single:
-            self.shared = (*ids, size)
-        return ids
-
     def close(self) -> None:
         self.db.close()
         verify_database(self.path, self.verification)
