@@ -83,12 +83,12 @@ colmap_schema_option = click.option(
 )
 
 
-def database_option(help: str, required: bool = False) -> Callable:
+def database_option(help: str) -> Callable:
     """``--database``, with ``--colmap-db`` as its old spelling."""
 
     def decorate(command: Callable) -> Callable:
         command = renamed("--colmap-db", "--database", type=output_file)(command)
-        return click.option("--database", type=output_file, required=required, help=help)(command)
+        return click.option("--database", type=output_file, help=help)(command)
 
     return decorate
 

@@ -19,9 +19,11 @@ import numpy as np
 from ..runtime.errors import GiftError
 from .colmap.database import read_db_attrs
 from .colmap.schema import read_schema
-from .h5_reading import open_h5, read_attrs
+from .h5_reading import list_h5_names, open_h5, read_attrs
 
 SQLITE_MAGIC = b"SQLite format 3\x00"
+KINDS = {"keypoints": "features", "matches0": "matches"}
+"""The dataset that makes a group an image of a features file, or a pair of a matches file."""
 
 
 class UnknownFileError(GiftError, ValueError):
@@ -55,36 +57,18 @@ def summarize(path: Path) -> dict:
         raise UnknownFileError(
             f"{path}: neither HDF5 (features, matches) nor SQLite (COLMAP database)"
         )
+    names = [n for n in list_h5_names(path) if n]  # "": datasets at the root
     with open_h5(path) as f:
-        groups = [g for g in f.values() if isinstance(g, h5py.Group)]
-        first = groups[0] if groups else None
-        while (
-            isinstance(first, h5py.Group) and "keypoints" not in first and "matches0" not in first
-        ):
-            first = next((g for g in first.values() if isinstance(g, h5py.Group)), None)
-        if first is None:
-            raise UnknownFileError(f"{path}: an HDF5 file with no image or pair groups")
-        kind = "features" if "keypoints" in first else "matches"
-    return _features_summary(path) if kind == "features" else _matches_summary(path)
+        kind = next((KINDS[d] for n in names for d in KINDS if d in f[n]), None)
+    if kind is None:
+        raise UnknownFileError(f"{path}: an HDF5 file with no image or pair groups")
+    return (_features_summary if kind == "features" else _matches_summary)(path, names)
 
 
-def _visit_groups(f: h5py.File, holds: str) -> dict[str, h5py.Group]:
-    """Every group (by its full name) that holds the dataset ``holds``."""
-    found: dict[str, h5py.Group] = {}
-
-    def visit(name: str, item: object) -> None:
-        if isinstance(item, h5py.Group) and holds in item:
-            found[name] = item
-
-    f.visititems(visit)
-    return found
-
-
-def _features_summary(path: Path) -> dict:
+def _features_summary(path: Path, names: list[str]) -> dict:
     keypoints, dims, sizes = [], set(), set()
     with open_h5(path) as f:
-        groups = _visit_groups(f, "keypoints")
-        for group in groups.values():
+        for group in (f[n] for n in names if "keypoints" in f[n]):
             keypoints.append(int(group["keypoints"].shape[0]))
             if "descriptors" in group:
                 dims.add(int(group["descriptors"].shape[0]))
@@ -103,12 +87,13 @@ def _features_summary(path: Path) -> dict:
     }
 
 
-def _matches_summary(path: Path) -> dict:
+def _matches_summary(path: Path, names: list[str]) -> dict:
     per_pair: list[int] = []
     per_image: dict[str, int] = {}
     with_digests = 0
     with open_h5(path) as f:
-        for name, group in _visit_groups(f, "matches0").items():
+        for name in (n for n in names if "matches0" in f[n]):
+            group = f[name]
             count = int(np.count_nonzero(group["matches0"][()] >= 0))
             per_pair.append(count)
             with_digests += "keypoints_sha1" in group
@@ -132,18 +117,20 @@ def _database_summary(path: Path) -> dict:
     if schema is None:
         raise UnknownFileError(f"{path}: an SQLite file without COLMAP's images table")
 
-    def rows(con: sqlite3.Connection, table: str, where: str = "") -> list[int]:
-        tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-        if table not in tables:
-            return []
-        return [r[0] for r in con.execute(f"SELECT rows FROM {table} {where}")]
-
     with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as con:
+        tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+
+        def rows(table: str) -> list[int]:
+            """The ``rows`` column of a table of per-image or per-pair blobs ([] without it)."""
+            return (
+                [r[0] for r in con.execute(f"SELECT rows FROM {table}")] if table in tables else []
+            )
+
         cameras = con.execute("SELECT COUNT(*) FROM cameras").fetchone()[0]
         images = con.execute("SELECT COUNT(*) FROM images").fetchone()[0]
-        keypoints = rows(con, "keypoints")
-        matches = [n for n in rows(con, "matches") if n > 0]
-        verified = [n for n in rows(con, "two_view_geometries") if n > 0]
+        keypoints = rows("keypoints")
+        matches = [n for n in rows("matches") if n > 0]
+        verified = [n for n in rows("two_view_geometries") if n > 0]
     return {
         "kind": "colmap database",
         "path": str(path),

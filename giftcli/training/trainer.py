@@ -223,7 +223,9 @@ class Trainer:
                 "stage1",
                 lambda s, r, m, _: stage1_terms(extractor, s, GIFT_GRID, r, m, self.device, dtype),
             ),
-            torch.no_grad()(lambda img, kp: cnn_descriptors(extractor, img, kp.xy, dtype).numpy()),
+            torch.no_grad()(
+                lambda img, kp: cnn_descriptors(extractor, img, kp.xy, dtype).cpu().numpy()
+            ),
         )
 
     def _stage2(self, model) -> Stage:

@@ -95,6 +95,21 @@ def read_intrinsics(path: Path) -> dict:
     return cameras
 
 
+def known_camera(known: dict, name: str, size: tuple[int, int], intrinsics: Path, seen: str):
+    """The camera that ``intrinsics`` lists for image ``name`` (None where it lists none).
+
+    Raises:
+        ColmapError: its size is not the image's ``size`` (``seen`` says where that size
+            was read, for the message).
+    """
+    camera = known.get(name)
+    if camera is not None and (camera.width, camera.height) != tuple(size):
+        raise ColmapError(
+            f"{intrinsics}: {name} is {camera.width}x{camera.height} there, but {seen}"
+        )
+    return camera
+
+
 def cameras_for(
     features: Path,
     sizes: dict[str, tuple[int, int]],
@@ -107,12 +122,9 @@ def cameras_for(
     unknown = sorted(set(known) - set(sizes))
     if unknown:
         raise ColmapError(f"{intrinsics}: images not in {features}: {', '.join(unknown[:10])}")
-    for name, camera in known.items():
-        if (camera.width, camera.height) != sizes[name]:
-            raise ColmapError(
-                f"{intrinsics}: {name} is {camera.width}x{camera.height} there, "
-                f"but {sizes[name][0]}x{sizes[name][1]} in {features}"
-            )
+    for name in known:
+        w, h = sizes[name]
+        known_camera(known, name, (w, h), intrinsics, f"{w}x{h} in {features}")
     if options.single:
         distinct = sorted({f"{w}x{h}" for w, h in sizes.values()})
         if len(distinct) > 1:

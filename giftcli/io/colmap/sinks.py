@@ -13,7 +13,7 @@ from ...types import Features, Pair
 from ..features_file import iter_features
 from ..matches_file import MatchInputError, iter_matches0, matches0_to_pairs
 from ..staged_h5 import OutputMismatchError
-from .cameras import CameraOptions, camera_from_image_size, read_intrinsics
+from .cameras import CameraOptions, camera_from_image_size, known_camera, read_intrinsics
 from .database import (
     encode_descriptors,
     open_database,
@@ -157,12 +157,8 @@ class ColmapFeatureSink:
                     f"{size[0]}x{size[1]}, the camera {shared_size[0]}x{shared_size[1]}"
                 )
             return camera_id, rig_id
-        camera = self.known.get(name)
-        if camera is not None and (camera.width, camera.height) != size:
-            raise ColmapError(
-                f"{self.cameras.intrinsics}: {name} is {camera.width}x{camera.height} there, "
-                f"but the image is {size[0]}x{size[1]}"
-            )
+        seen = f"the image is {size[0]}x{size[1]}"
+        camera = known_camera(self.known, name, size, self.cameras.intrinsics, seen)
         if camera is None:
             camera = camera_from_image_size(*size, self.cameras.model, self.image_dir / name)
         ids = write_camera_and_rig(self.db, camera)
