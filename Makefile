@@ -26,8 +26,10 @@ colmap:
 		$$SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends colmap \
 		|| echo "make: could not install colmap; the tests that run it will be skipped"; }
 
+# The tests run one torch thread each (tests/conftest.py), so one worker per core
+# (pytest-xdist) uses the machine: about half the time of one worker on 2 cores.
 test: install colmap lint
-	$(BIN)/python -m pytest -q -rs --durations=10
+	$(BIN)/python -m pytest -q -rs --durations=10 -n auto --maxprocesses 4
 
 test-slow: install
 	$(BIN)/python -m pytest -q -m slow

@@ -10,12 +10,13 @@ by side in threads (giftcli/runtime/thread_jobs.py) and with PyTorch's InstanceN
 instead of the fused native kernel (giftcli/model/fused_norm.py), gift-xf (the same group on
 XFeat's backbone, and its upright counterpart gift-xf-s), XFeat alone (its descriptors at the
 keypoints, and its own detect + describe), OpenCV SIFT, and the machine's
-float32 matmul rate. gift-xf and gift-xf-s are also profiled stage by stage (the stages of
-their describe step, each timed and its FLOPs counted, their rate set against the matmul
-rate). gift-xf's and gift-xf-s's time over gift-dw's is timed apart, the
-three describes in turn round by round (a single row drifts over a run on a shared
-machine). The CNN's FLOPs are counted from its layer shapes. Weights are seeded random
-ones (XFeat's are the published ones): speed does not depend on them.
+float32 matmul rate. gift-xf, gift-xf-s and gift-xf-fast (gift-xf's patch and group centre on
+4 quarter turns, no group CNNs) are also profiled stage by stage (the stages of their
+describe step, each timed and its FLOPs counted, their rate set against the matmul rate).
+Their time over gift-dw's is timed apart, the describes in turn round by round (a single
+row drifts over a run on a shared machine). The CNN's FLOPs are counted from its layer
+shapes. gift and gift-dw have seeded random weights, the XFeat-based ones the shipped
+weights: speed does not depend on them.
 Then the folder throughput: whole ``gift extract`` processes (start-up included) over
 ``--folder-images`` 480x360 photos from data/ for the default descriptor, XFeat (at the
 DoG keypoints and at its own) and SIFT.
@@ -60,7 +61,7 @@ from giftcli.model.group_sampling import GIFT_GRID, GroupWarps, warp_group
 from giftcli.model.networks import InstanceNorm, VanillaCNN, l2_normalize, normalize_image
 from giftcli.model.precision import cpu_has_native_bf16
 from giftcli.model.registry import architecture
-from giftcli.model.weights import load_xfeat_net, load_xfeat_state
+from giftcli.model.weights import load_model, load_xfeat_net
 from giftcli.model.xfeat import XFEAT
 from giftcli.runtime.thread_jobs import in_order
 
@@ -170,8 +171,9 @@ def stage_profile(model, image, keypoints, repeats: int) -> list[tuple[str, floa
         "group features (warps, backbone, windows)": lambda: model.window_features(
             image, xy, sizes, angles
         ),
-        "group CNNs (embedder)": lambda: model.embedder(gfeats),
     }
+    if model.embedder is not None:
+        stages["group CNNs (embedder)"] = lambda: model.embedder(gfeats)
     if model.settings.patch is not None:
         stages["keypoint patches"] = lambda: model.patch_part(image, xy, sizes, angles)
     if model.settings.image_share:
@@ -253,13 +255,9 @@ def main() -> None:
     torch.manual_seed(0)
     model = build_model(architecture("gift")).eval()
     windowed = build_model(architecture("gift-dw")).eval()
-    on_xfeat = build_model(architecture("gift-xf"))
-    on_xfeat.extractor.net.load_state_dict(load_xfeat_state()[0])
-    on_xfeat.eval()
-    upright_xfeat = build_model(architecture("gift-xf-s"))
-    for net in (upright_xfeat.extractor.net, upright_xfeat.patch_extractor.net):
-        net.load_state_dict(load_xfeat_state()[0])
-    upright_xfeat.eval()
+    on_xfeat, upright_xfeat, fast_xfeat = (
+        load_model(name)[0] for name in ("gift-xf", "gift-xf-s", "gift-xf-fast")
+    )
     xfeat = XFeatDescriptor(*load_xfeat_net())
     xfeat_detector = XFeatDetector(max_keypoints=NUM_KEYPOINTS)
     cnn = model.extractor
@@ -342,12 +340,17 @@ def main() -> None:
             ("gift-dw", windowed),
             ("gift-xf", on_xfeat),
             ("gift-xf-s", upright_xfeat),
+            ("gift-xf-fast", fast_xfeat),
         )
     }
     ratios = interleaved_ratios(describes, "gift-dw", max(3, args.repeats))
     profiles = {
         name: stage_profile(model, image, dog, args.repeats)
-        for name, model in (("gift-xf", on_xfeat), ("gift-xf-s", upright_xfeat))
+        for name, model in (
+            ("gift-xf", on_xfeat),
+            ("gift-xf-s", upright_xfeat),
+            ("gift-xf-fast", fast_xfeat),
+        )
     }
     rates = matmul_rates(args.repeats)
     matmul = max(rates.values())
@@ -392,7 +395,7 @@ def main() -> None:
         "(bars: AMX <= 0.33 and <= 150 ms; AVX-512-BF16 only <= 0.67)"
     )
     rounds = max(3, args.repeats)
-    for name in ("gift-xf", "gift-xf-s"):
+    for name in ("gift-xf", "gift-xf-s", "gift-xf-fast"):
         median, low, high = ratios[name]
         bar = " (bar: <= 0.5)" if name == "gift-xf" else ""
         print(

@@ -12,8 +12,11 @@ import torch
 from conftest import SHIPPED_WEIGHTS, describe, make_texture, rotate_clockwise
 
 from giftcli.features.descriptors import load_descriptor
-from giftcli.model.descriptor_models import ModelSettings, build_model
+from giftcli.model.descriptor_models import build_model
+from giftcli.model.group_features import sample_feature_map
 from giftcli.model.keypoint_patches import PatchReading, keypoint_patches, patch_features
+from giftcli.model.model_settings import ModelSettings
+from giftcli.model.networks import normalize_image
 from giftcli.model.registry import architecture
 from giftcli.model.weights import load_model, load_xfeat_state, register_weights
 from giftcli.model.xfeat import XFeatBackbone, image_descriptors
@@ -110,20 +113,59 @@ def test_gift_xf_puts_its_patch_features_first_with_their_share(gift_xf: Path) -
 
 def test_gift_xf_descriptors_follow_a_90_degree_turn(gift_xf: Path) -> None:
     """Whole descriptors (patch, window centre and embedding) of keypoints turned with
-    their image are the originals', far from the others'; gift-xf-s's patches stay upright."""
-    model, _ = load_model("gift-xf", directory=gift_xf)
+    their image are the originals', far from the others' (gift-xf-fast's too); gift-xf-s's
+    patches stay upright."""
     image = make_texture(161, 225, seed=3)
     image_t, xy_t = rotate_clockwise(image, XY, 1)
-    d0 = describe(model, image, XY, SIZES, ANGLES)
-    d1 = describe(model, image_t, xy_t, SIZES, (ANGLES + 90.0) % 360)
-    cos = d0 @ d1.T
-    others = np.where(np.eye(len(XY), dtype=bool), -np.inf, cos).max(1)
-    assert np.diag(cos).min() > 0.99, np.diag(cos)
-    assert others.max() < np.diag(cos).min() - 0.05, others  # measured 0.85-0.93
+    for name in ("gift-xf", "gift-xf-fast"):
+        model, _ = load_model(name, directory=gift_xf)
+        d0 = describe(model, image, XY, SIZES, ANGLES)
+        d1 = describe(model, image_t, xy_t, SIZES, (ANGLES + 90.0) % 360)
+        cos = d0 @ d1.T
+        others = np.where(np.eye(len(XY), dtype=bool), -np.inf, cos).max(1)
+        assert np.diag(cos).min() > 0.99, (name, np.diag(cos))
+        assert others.max() < np.diag(cos).min() - 0.05, (name, others)  # measured 0.85-0.93
     upright, _ = load_model("gift-xf-s", directory=gift_xf)
     u0 = describe(upright, image, XY, SIZES, ANGLES)
     u1 = describe(upright, image, XY, SIZES, ANGLES + 90.0)
     np.testing.assert_allclose(u0, u1, atol=1e-6)  # angles are not used
+
+
+def test_gift_xf_fast_reads_the_patch_and_its_quarter_turn_warps(gift_xf: Path) -> None:
+    """gift-xf-fast: no group CNNs and no weights of its own; after the patch come
+    XFeat's features on the warps of the keypoint's group elements placed with each
+    reference size: at a quarter-turn angle and the largest reference size, the image
+    turned by that angle at full resolution (for the other reference too where the
+    keypoint is that small), 2 half-octave levels coarser where it is not."""
+    model, digest = load_model("gift-xf-fast", directory=gift_xf)
+    settings = model.settings
+    assert model.embedder is None and model.dim == 64 + 64 * len(settings.centre_references)
+    assert digest == load_xfeat_state()[1]  # XFeat's file is all it loads
+    small, large = settings.centre_references
+    image = make_texture(161, 225, seed=6)
+    share = (1 - settings.patch.share) / 2
+    for size in (small, large):
+        sizes = np.full(len(XY), size)
+        for turns in range(4):
+            angles = np.full(len(XY), 90.0 * turns)
+            desc = describe(model, image, XY, sizes, angles)
+            np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
+            patches = patch_features(model.extractor, image, XY, sizes, angles, settings.patch)
+            np.testing.assert_allclose(
+                desc[:, :64], settings.patch.share**0.5 * patches.numpy(), atol=1e-6
+            )
+            # OpenCV's angle a turns the keypoint's frame by -a: its upright view is the
+            # image turned clockwise by a
+            turned, xy_t = rotate_clockwise(image, XY, -turns % 4)
+            with torch.no_grad():
+                fmap = model.extractor(normalize_image(torch.from_numpy(turned[None])))
+                full = sample_feature_map(fmap, torch.from_numpy(xy_t[None]).float(), 8)[0]
+            full = share**0.5 * torch.nn.functional.normalize(full, dim=1).numpy()
+            np.testing.assert_allclose(desc[:, 128:], full, atol=1e-5)
+            if size == small:
+                np.testing.assert_allclose(desc[:, 64:128], full, atol=1e-5)
+            else:  # read 2 levels coarser: another feature
+                assert np.abs(desc[:, 64:128] - full).max() > 0.05
 
 
 def test_gift_xf_s_reads_its_patch_backbone_and_the_whole_image(gift_xf: Path) -> None:

@@ -16,7 +16,7 @@ from giftcli.features.descriptors import load_descriptor
 from giftcli.features.memory_guard import DescribeCost
 from giftcli.features.presets import PRESETS
 from giftcli.model import registry
-from giftcli.model.descriptor_models import ModelSettings
+from giftcli.model.model_settings import ModelSettings
 from giftcli.model.registry import (
     DESCRIPTORS,
     LEARNED,
@@ -39,7 +39,8 @@ def test_every_spec_is_complete(name):
     assert spec.family in (LEARNED, XFEAT_PEER, SIFT_PEER)
     assert spec.bytes_per_megapixel > 0 and spec.bytes_per_keypoint > 0
     assert (spec.family == LEARNED) == (spec.architecture is not None)
-    assert (spec.family == LEARNED) == (spec.weights is not None)
+    trained_here = spec.architecture is not None and spec.architecture.own_weights
+    assert trained_here == (spec.weights is not None)
     shipped = read_manifest(weights_dir())
     assert set(spec.weights_entries()) <= set(shipped), "weights the manifest lacks"
     if spec.trainable:  # the shipped file was trained as the registry says

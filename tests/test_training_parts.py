@@ -28,6 +28,7 @@ from giftcli.training.samples import (
     simulate_detections,
 )
 from giftcli.training.schedule import exclusion_radius, learning_rate
+from giftcli.training.train_config import TrainConfig
 from giftcli.training.triplet_loss import exclusion_mask, mine_violator, triplet_loss
 
 
@@ -272,3 +273,11 @@ def test_stage2_distances_are_those_of_the_descriptors_describe_writes(tmp_path,
     e1 = describe(model, sample.image1, sample.points1, det.sizes1[:n], det.angles1[:n])
     assert e0.shape[1] == 64 + 64 + 128
     np.testing.assert_allclose(d_pos2.numpy(), ((e0 - e1) ** 2).sum(1), atol=1e-4)
+
+
+def test_a_model_without_group_cnns_is_not_trained():
+    """A centre share of 1 (``gift-xf-fast``'s) leaves stage 2 nothing; the library says so
+    before a run starts (the CLI's range already stops at 1)."""
+    with pytest.raises(ValueError, match="no group CNNs to train"):
+        TrainConfig(model="gift-xf", centre_share=1.0).checked_settings()
+    assert TrainConfig(model="gift-xf", centre_share=0.5).checked_settings().embeds

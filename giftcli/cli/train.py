@@ -6,9 +6,8 @@ from pathlib import Path
 
 import click
 
-from ..features.presets import DEFAULT_SETTINGS
 from ..model.group_sampling import BLURS
-from ..model.registry import TRAINABLE
+from ..model.registry import PAPER_DESCRIPTOR, TRAINABLE
 from ..model.xfeat import DESCRIPTOR_BLOCKS
 from ..training.homography_modes import MOTION_MIXES
 from ..training.samples import DOG_SIZES
@@ -41,9 +40,10 @@ def _window_sizes(value: str) -> tuple[float, ...]:
 @click.option(
     "--model",
     type=click.Choice(sorted(TRAINABLE)),
-    default=DEFAULT_SETTINGS.descriptor,
+    default=PAPER_DESCRIPTOR,
     show_default=True,
-    help="gift-dw: gift with group windows at the detected scale and orientation",
+    help="the model whose weights to train (the default descriptor, gift-xf-fast, has none "
+    "of its own); gift-dw: gift with group windows at the detected scale and orientation",
 )
 @click.option(
     "--image-list",

@@ -3,9 +3,10 @@
 ``gift`` and ``gift-r`` are the GIFT networks, ``gift-dw`` GIFT with its group windows
 placed by each keypoint's detected scale and orientation, ``gift-s`` the same weights
 with the scale window alone (upright), ``gift-xf`` the same group machinery on XFeat's
-pretrained descriptor map, ``gift-xf-s`` its upright counterpart (with a patch backbone
-distilled for upright patches and XFeat's own feature), ``vcnn`` the paper's vanilla-CNN
-baseline, ``xfeat`` XFeat's own descriptors (upright, read at the keypoints) and
+pretrained descriptor map, ``gift-xf-fast`` (the default) its patch and group centre
+without the group CNNs on 4 quarter turns, ``gift-xf-s`` its upright counterpart (with a
+patch backbone distilled for upright patches and XFeat's own feature), ``vcnn`` the
+paper's vanilla-CNN baseline, ``xfeat`` XFeat's own descriptors (upright, read at the keypoints) and
 ``sift`` OpenCV's SIFT computed at the detector's keypoints (with their DoG scale and
 orientation). Every descriptor is float32 and L2-normalised;
 learned ones compute in the precision they were built with (giftcli/model/precision.py).
@@ -21,7 +22,8 @@ import numpy as np
 import torch
 
 from ..io.images import to_gray
-from ..model.descriptor_models import GROUP_KIND, GIFTModel, VCNNModel, model_inputs
+from ..model.descriptor_models import GIFTModel, VCNNModel, model_inputs
+from ..model.model_settings import GROUP_KIND
 from ..model.networks import l2_normalize
 from ..model.precision import DTYPES, resolve_precision
 from ..model.registry import SIFT_PEER, XFEAT_PEER, descriptor_spec

@@ -10,128 +10,15 @@ from torch import nn
 
 from ..runtime.thread_jobs import job_slots, map_jobs
 from .group_features import compute_group_features, sample_feature_map
-from .group_sampling import GroupGrid
-from .group_windows import GroupWindow, select_windows, usable_depth, window_starts
-from .keypoint_patches import PatchReading, patch_features
+from .group_windows import select_windows, usable_depth, window_starts
+from .keypoint_patches import patch_features
+from .model_settings import GROUP_KIND, ModelSettings
 from .networks import BilinearGroupEmbedder, VanillaCNN, l2_normalize, normalize_image
-from .xfeat import DESCRIPTOR_BLOCKS, XFEAT, XFeatBackbone, image_descriptors
-
-GROUP_KIND, PLAIN_KIND = "gift", "vcnn"
-"""The two kinds of model (:attr:`ModelSettings.kind`), as manifests record them."""
-
-BACKBONES = ("cnn", XFEAT)
-"""The networks a GIFT model can run on its warps (:attr:`ModelSettings.backbone`)."""
+from .xfeat import XFEAT, XFeatBackbone, image_descriptors
 
 KEYPOINT_CHUNK = 4096
 """Keypoints embedded per group-CNN pass at most: bounds memory for dense keypoint sets
 (fewer when that gives each job slot a chunk, :func:`giftcli.runtime.thread_jobs.job_slots`)."""
-
-
-@dataclass(frozen=True)
-class ModelSettings:
-    """Architecture of a learned descriptor; stored with its weights in the manifest.
-
-    ``kind`` is ``"gift"`` (group features + group CNNs + bilinear pooling) or
-    ``"vcnn"`` (a plain CNN feature map sampled at the keypoints). ``grid`` is the
-    embedder's group grid and ``window`` where it sits in the sampled group
-    (giftcli/model/group_windows.py). ``backbone`` is the network run on every warp:
-    ``"cnn"``, gift's own vanilla CNN (``cnn_channels``, ``cnn_pool_after``, trained by
-    stage 1), or ``"xfeat"``, XFeat's pretrained descriptor map (giftcli/model/xfeat.py),
-    frozen and shipped apart from the group CNNs. ``centre_share`` puts the backbone's
-    own feature at each keypoint's group element beside the embedding
-    (:class:`giftcli.model.networks.BilinearGroupEmbedder`; 0: the embedding alone).
-    ``patch`` puts the backbone's feature on a patch cut to each keypoint's frame in
-    front of all that, with the cosine share it names (giftcli/model/keypoint_patches.py;
-    read by the backbone, or by a copy of it whose ``patch.blocks`` were trained for
-    patches). ``image_share`` puts, after the patch, the pretrained backbone's own
-    feature on the whole upright image at its native resolution (what the ``xfeat``
-    descriptor is) at that share; the group embedding has what the two leave.
-    ``tuned_blocks`` names blocks of a pretrained backbone that were trained here beside
-    the group CNNs (:data:`giftcli.model.xfeat.DESCRIPTOR_BLOCKS`): the model's weights
-    file carries them, and they replace the published ones.
-    """
-
-    kind: str
-    cnn_channels: tuple[int, ...]
-    cnn_pool_after: tuple[int, ...]
-    grid: GroupGrid | None = None
-    alpha: int = 8
-    beta: int = 16
-    window: GroupWindow = GroupWindow()
-    backbone: str = "cnn"
-    centre_share: float = 0.0
-    patch: PatchReading | None = None
-    tuned_blocks: tuple[str, ...] = ()
-    image_share: float = 0.0
-
-    def __post_init__(self) -> None:
-        if self.backbone not in BACKBONES:
-            raise ValueError(f"unknown backbone {self.backbone!r}; choose from {list(BACKBONES)}")
-        if not 0.0 <= self.centre_share < 1.0:
-            raise ValueError(f"centre_share must be in [0, 1), got {self.centre_share}")
-        if self.patch is not None and self.kind != GROUP_KIND:
-            raise ValueError(f"a patch reading needs a 'gift' model, not {self.kind!r}")
-        patch_blocks = self.patch.blocks if self.patch else ()
-        on_pretrained = self.kind == GROUP_KIND and self.pretrained_backbone
-        if self.tuned_blocks and not on_pretrained:
-            raise ValueError("tuned backbone blocks need a 'gift' model on a pretrained backbone")
-        if patch_blocks and not on_pretrained:
-            raise ValueError("a patch backbone's blocks need a 'gift' model on a pretrained one")
-        unknown = sorted(set(self.tuned_blocks + patch_blocks) - set(DESCRIPTOR_BLOCKS))
-        if unknown:
-            raise ValueError(f"unknown backbone blocks {unknown}; choose from {DESCRIPTOR_BLOCKS}")
-        if not 0.0 <= self.image_share < 1.0:
-            raise ValueError(f"image_share must be in [0, 1), got {self.image_share}")
-        if self.image_share and not on_pretrained:
-            raise ValueError("an image share needs a 'gift' model on a pretrained backbone")
-        if (self.patch.share if self.patch else 0.0) + self.image_share >= 1.0:
-            raise ValueError("the patch and image shares leave nothing to the group embedding")
-
-    @property
-    def pretrained_backbone(self) -> bool:
-        """Whether the warps' network comes pretrained from elsewhere (not trained here)."""
-        return self.backbone != "cnn"
-
-    def to_dict(self) -> dict:
-        d = {
-            "kind": self.kind,
-            "cnn_channels": list(self.cnn_channels),
-            "cnn_pool_after": list(self.cnn_pool_after),
-        }
-        if self.kind == GROUP_KIND:
-            d.update(grid=self.grid.to_dict(), alpha=self.alpha, beta=self.beta)
-            d["window"] = self.window.to_dict()
-            if self.centre_share:  # manifests from before the setting stay as they were
-                d["centre_share"] = self.centre_share
-            if self.patch is not None:
-                d["patch"] = self.patch.to_dict()
-        if self.backbone != "cnn":  # manifests from before the setting stay as they were
-            d["backbone"] = self.backbone
-        if self.tuned_blocks:
-            d["tuned_blocks"] = list(self.tuned_blocks)
-        if self.image_share:
-            d["image_share"] = self.image_share
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> ModelSettings:
-        kind = d.get("kind")
-        if kind not in (GROUP_KIND, PLAIN_KIND):
-            raise ValueError(f"unknown model kind {kind!r}; expected 'gift' or 'vcnn'")
-        return cls(
-            kind=kind,
-            cnn_channels=tuple(int(c) for c in d["cnn_channels"]),
-            cnn_pool_after=tuple(int(p) for p in d["cnn_pool_after"]),
-            grid=GroupGrid.from_dict(d["grid"]) if kind == GROUP_KIND else None,
-            alpha=int(d.get("alpha", 8)),
-            beta=int(d.get("beta", 16)),
-            window=GroupWindow.from_dict(d.get("window")),
-            backbone=str(d.get("backbone", "cnn")),
-            centre_share=float(d.get("centre_share", 0.0)),
-            patch=PatchReading.from_dict(d.get("patch")),
-            tuned_blocks=tuple(str(b) for b in d.get("tuned_blocks", ())),
-            image_share=float(d.get("image_share", 0.0)),
-        )
 
 
 def as_numpy(value: torch.Tensor | None) -> np.ndarray | None:
@@ -206,12 +93,16 @@ class GIFTModel(LearnedModel):
             if settings.backbone == XFEAT
             else VanillaCNN(settings.cnn_channels, settings.cnn_pool_after)
         )
-        self.embedder = BilinearGroupEmbedder(
-            self.extractor.out_channels,
-            settings.alpha,
-            settings.beta,
-            settings.grid.cyclic,
-            settings.centre_share,
+        self.embedder = (
+            BilinearGroupEmbedder(
+                self.extractor.out_channels,
+                settings.alpha,
+                settings.beta,
+                settings.grid.cyclic,
+                settings.centre_share,
+            )
+            if settings.embeds
+            else None
         )
         self.patch_extractor = (
             XFeatBackbone() if settings.patch is not None and settings.patch.blocks else None
@@ -219,7 +110,11 @@ class GIFTModel(LearnedModel):
         """The patches' own copy of the backbone (``patch.blocks`` trained for patches)."""
         patch_dim = self.extractor.out_channels if settings.patch else 0
         image_dim = self.extractor.out_channels if settings.image_share else 0
-        self.dim = patch_dim + image_dim + self.embedder.out_dim
+        centres = len(settings.centre_references) or 1
+        group_dim = (
+            self.embedder.out_dim if self.embedder else centres * self.extractor.out_channels
+        )
+        self.dim = patch_dim + image_dim + group_dim
 
     def forward(
         self,
@@ -267,7 +162,9 @@ class GIFTModel(LearnedModel):
         angles: np.ndarray | None,
         batched: bool = True,
     ) -> torch.Tensor:
-        """(N, C, S, R) float32 group features of each keypoint's window."""
+        """(N, C, S, R) float32 group features of each keypoint's window; with
+        ``centre_references``, (N, C, K, R): row k the first scale of the window placed
+        with the k-th reference size."""
         device = next(self.parameters()).device
         window = self.settings.window
         grid = window.sample_grid(self.grid)
@@ -281,16 +178,17 @@ class GIFTModel(LearnedModel):
         )
         if window.mode == "fixed":
             return gfeats
-        scale_start, rot_start = window_starts(
-            window, self.grid, grid.num_scales, sizes, angles, len(gfeats)
-        )
-        return select_windows(
-            gfeats,
-            torch.from_numpy(scale_start).to(device),
-            torch.from_numpy(rot_start).to(device),
-            self.grid,
-            window.scale_substeps,
-        )
+        windows = []
+        for reference in self.settings.centre_references or (window.reference_size,):
+            placed = replace(window, reference_size=reference)
+            starts = window_starts(placed, self.grid, grid.num_scales, sizes, angles, len(gfeats))
+            scale_start, rot_start = (torch.from_numpy(x).to(device) for x in starts)
+            windows.append(
+                select_windows(gfeats, scale_start, rot_start, self.grid, window.scale_substeps)
+            )
+        if not self.settings.centre_references:
+            return windows[0]
+        return torch.cat([w[:, :, :1] for w in windows], dim=2)
 
     def patch_part(
         self,
@@ -337,9 +235,14 @@ class GIFTModel(LearnedModel):
     def join(self, parts: PartFeatures, in_jobs: bool = False) -> torch.Tensor:
         """The descriptor: the patch and image features before the group embedding of
         the windows, at their cosine shares (the embedding has the rest). ``in_jobs``
-        embeds chunks of keypoints in thread jobs (inference)."""
+        embeds chunks of keypoints in thread jobs (inference). Without group CNNs the
+        windows' centre feature stands in for the embedding."""
         window = parts.window
-        if in_jobs:
+        if self.embedder is None:  # the centre at each reference size, equal shares
+            count = len(self.settings.centre_references) or 1
+            centres = l2_normalize(window[:, :, :count, window.shape[3] // 2].float(), dim=1)
+            embedded = centres.transpose(1, 2).flatten(1) / count**0.5
+        elif in_jobs:
             device = window.device
             chunk = min(KEYPOINT_CHUNK, max(1, -(-len(window) // job_slots(device))))
             chunks = map_jobs(self.embedder, window.split(chunk), device)

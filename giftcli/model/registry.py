@@ -11,10 +11,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-from .descriptor_models import GROUP_KIND, PLAIN_KIND, ModelSettings
-from .group_sampling import GIFT_GRID, GIFT_R_GRID
+from .group_sampling import GIFT_GRID, GIFT_R_GRID, GroupGrid
 from .group_windows import GroupWindow
 from .keypoint_patches import PatchReading
+from .model_settings import GROUP_KIND, PLAIN_KIND, ModelSettings
 from .xfeat import XFEAT
 
 LEARNED, XFEAT_PEER, SIFT_PEER = "learned", XFEAT, "sift"
@@ -28,15 +28,17 @@ class DescriptorSpec:
 
     ``architecture`` is the model of a learned descriptor; ``weights`` the manifest entry
     it loads (its own name, or, for a *reading*, the model whose weights it reads with
-    another ``window_mode``). The costs are the memory the guard reserves
-    (:mod:`giftcli.features.memory_guard`: peak bytes per megapixel described, per
-    keypoint). The architectures: ``gift-dw`` has half-octave levels, a window spanning 2
-    octaves of an 11-level pyramid (1 .. 1/32); ``gift-xf`` the same group on XFeat's
-    pretrained descriptor map, read with its keypoint's group element (centre) and on
-    keypoint patches; ``gift-xf-s`` that group upright, its patches read by a backbone
-    distilled for upright patches, and XFeat's own feature beside them (the shares
-    chosen on the validation splits). ``compare`` marks the descriptors ``gift bench``
-    runs by default.
+    another ``window_mode``; None where nothing of it is trained here). The costs are
+    the memory the guard reserves (:mod:`giftcli.features.memory_guard`: peak bytes per
+    megapixel described, per keypoint). The architectures: ``gift-dw`` has half-octave
+    levels, a window spanning 2 octaves of an 11-level pyramid (1 .. 1/32); ``gift-xf``
+    the same group on XFeat's pretrained descriptor map, read with its keypoint's group
+    element (centre) and on keypoint patches, with group CNNs; ``gift-xf-fast`` that patch
+    and centre without the group CNNs, on 4 quarter turns instead of 8 eighth turns, the
+    centre read at two reference sizes (3 and 6 px) on the same warps; ``gift-xf-s`` that
+    group upright, its patches read by a backbone distilled for upright patches, and
+    XFeat's own feature beside them (the shares chosen on the validation splits).
+    ``compare`` marks the descriptors ``gift bench`` runs by default.
     """
 
     name: str
@@ -61,8 +63,9 @@ class DescriptorSpec:
             return (XFEAT,)
         if self.architecture is None:
             return ()
+        own = (self.weights,) if self.weights else ()  # None: nothing trained here
         backbone = (XFEAT,) if self.architecture.pretrained_backbone else ()
-        return (self.weights, *backbone)
+        return (*own, *backbone)
 
 
 _GIFT = ModelSettings(GROUP_KIND, (16, 32, 32, 32), (1,), GIFT_GRID)
@@ -82,6 +85,17 @@ _GIFT_XF = ModelSettings(
     backbone=XFEAT,
     centre_share=0.9,
     patch=PatchReading(size=64, extent=8.0, share=0.6),
+)
+_GIFT_XF_FAST = ModelSettings(
+    GROUP_KIND,
+    (),
+    (),
+    GroupGrid(1, 0.7071, (-90.0, 0.0, 90.0)),
+    window=GroupWindow("detector", depth=11, reference_size=3.0, interpolate=True),
+    backbone=XFEAT,
+    centre_share=1.0,
+    patch=PatchReading(size=64, extent=8.0, share=0.6),
+    centre_references=(3.0, 6.0),
 )
 _GIFT_XF_S = replace(
     _GIFT_XF,
@@ -123,10 +137,18 @@ _SPECS = (
     ),
     _learned(
         "gift-xf",
-        "the default: GIFT on XFeat's network, for photos upright or turned",
+        "gift-xf-fast's parent: 8 turns and group CNNs, twice the time",
         _GIFT_XF,
         1.3e9,
         3000,
+    ),
+    DescriptorSpec(
+        "gift-xf-fast",
+        "the default: XFeat on turned keypoint patches and 4 quarter-turn warps",
+        LEARNED,
+        1.3e9,
+        3000,
+        _GIFT_XF_FAST,
         compare=True,
     ),
     _learned(
@@ -174,7 +196,7 @@ REGISTRY: dict[str, DescriptorSpec] = {spec.name: spec for spec in _SPECS}
 DESCRIPTORS = tuple(REGISTRY)
 """The descriptor names (``--descriptor``), in table order."""
 
-DEFAULT_DESCRIPTOR = "gift-xf"
+DEFAULT_DESCRIPTOR = "gift-xf-fast"
 """The descriptor of ``gift extract``'s default settings: the winner on real photographs,
 upright and rolled (docs/model.md, "Which descriptor")."""
 

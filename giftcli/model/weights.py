@@ -33,7 +33,8 @@ import torch
 from ..runtime.atomic import atomic_write_bytes, atomic_write_text
 from ..runtime.errors import GiftError
 from ..runtime.settings_diff import changed_settings
-from .descriptor_models import GROUP_KIND, GIFTModel, ModelSettings, VCNNModel, build_model
+from .descriptor_models import GIFTModel, VCNNModel, build_model
+from .model_settings import GROUP_KIND, ModelSettings
 from .registry import REGISTRY
 from .xfeat import XFEAT, XFeatNet
 
@@ -220,10 +221,12 @@ def load_model(
     name: str, device: torch.device | str = "cpu", directory: Path | None = None
 ) -> tuple[GIFTModel | VCNNModel, str]:
     """Load a learned descriptor's model by name (:mod:`giftcli.model.registry`: its own
-    weights, or for a reading another model's, read with its window mode).
+    weights, or for a reading another model's, read with its window mode; a model with
+    nothing trained here, the pretrained backbone's alone).
 
     Returns:
-        ``(model, sha256)``, the model in eval mode on ``device``.
+        ``(model, sha256)``, the model in eval mode on ``device`` (the sha256 of its
+        weights file, or of the backbone's where it has none of its own).
 
     Raises:
         WeightsError: unknown name, missing file, sha256 or state-dict mismatch.
@@ -234,23 +237,28 @@ def load_model(
         learned = sorted(n for n, s in REGISTRY.items() if s.architecture is not None)
         raise WeightsError(f"unknown model {name!r}; choose from {learned}")
     stored = spec.weights
-    path, entry, digest = verified_file(stored, directory, _train_hint(stored))
-    settings = ModelSettings.from_dict(entry["settings"])
-    differences = settings_differences(spec.architecture, settings)
-    if differences:
-        logger.warning(
-            "%s: %s was trained with other settings than its architecture (%s); "
-            "built as the manifest says",
-            directory / "manifest.json",
-            stored,
-            ", ".join(differences),
-        )
+    if stored is None:  # nothing trained here: the pretrained backbone's weights alone
+        settings, state, digest = spec.architecture, {}, None
+        path = directory / "manifest.json"
+    else:
+        path, entry, digest = verified_file(stored, directory, _train_hint(stored))
+        settings = ModelSettings.from_dict(entry["settings"])
+        differences = settings_differences(spec.architecture, settings)
+        if differences:
+            logger.warning(
+                "%s: %s was trained with other settings than its architecture (%s); "
+                "built as the manifest says",
+                directory / "manifest.json",
+                stored,
+                ", ".join(differences),
+            )
+        state = _read_state(path, name)
     if spec.window_mode is not None:
         settings = replace(settings, window=replace(settings.window, mode=spec.window_mode))
     model = build_model(settings)
-    state = _read_state(path, name)
     if settings.kind == GROUP_KIND and settings.pretrained_backbone:
-        published, _ = load_xfeat_state(backbone_dir(directory))
+        published, backbone_digest = load_xfeat_state(backbone_dir(directory))
+        digest = digest or backbone_digest
         prefixes = [BACKBONE_PREFIX] + ([PATCH_BACKBONE_PREFIX] if model.patch_extractor else [])
         backbone = {p + "net." + k: v for p in prefixes for k, v in published.items()}
         tuned = _tuned_prefixes(settings)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from ..model.descriptor_models import GROUP_KIND, ModelSettings
+from ..model.model_settings import GROUP_KIND, ModelSettings
 from ..model.registry import PAPER_DESCRIPTOR, TRAINABLE, architecture
 from .samples import SampleConfig
 from .triplet_loss import MARGIN
@@ -115,6 +115,8 @@ class TrainConfig:
         if self.model not in TRAINABLE:
             raise ValueError(f"unknown model {self.model!r}; choose from {sorted(TRAINABLE)}")
         settings = self.model_settings()
+        if settings.kind == GROUP_KIND and not settings.embeds:
+            raise ValueError("a centre share of 1 leaves no group CNNs to train")
         if stage1_from is not None and settings.pretrained_backbone:
             raise ValueError("its backbone is pretrained (XFeat): it has no stage 1 to take")
         if self.freeze_embedder and not settings.tuned_blocks:

@@ -28,14 +28,9 @@ import numpy as np
 import torch
 
 from ..features.descriptors import model_descriptors
-from ..model.descriptor_models import (
-    GROUP_KIND,
-    PLAIN_KIND,
-    VCNNModel,
-    build_model,
-    cnn_descriptors,
-)
+from ..model.descriptor_models import VCNNModel, build_model, cnn_descriptors
 from ..model.group_sampling import GIFT_GRID
+from ..model.model_settings import GROUP_KIND, PLAIN_KIND
 from ..model.precision import DTYPES
 from ..model.weights import (
     BACKBONE_PREFIX,
