@@ -21,6 +21,8 @@ from giftcli.evaluation.pictures import LABEL_HEIGHT
 from giftcli.features.presets import DEFAULT_PRESET, DEFAULT_SETTINGS, PRESETS
 from giftcli.io.h5_reading import read_attrs
 from giftcli.io.matches_file import read_matches
+from giftcli.model.registry import TRAINABLE
+from giftcli.training.train_config import TrainConfig
 
 COMMANDS = [
     "extract", "pairs", "match", "import-colmap", "reconstruct", "info", "viz", "pose-eval",
@@ -88,12 +90,15 @@ def test_command_list_is_the_commands():
 
 def test_every_default_is_the_presets_default():
     """One source of truth: each command's documented default descriptor (and the
-    settings extract and pose-eval share) is :data:`DEFAULT_SETTINGS`."""
+    settings extract and pose-eval share) is :data:`DEFAULT_SETTINGS`; ``gift train``'s
+    model is the library's (:class:`TrainConfig`: the default descriptor has no weights
+    of its own to train)."""
     assert PRESETS[DEFAULT_PRESET] == DEFAULT_SETTINGS
     assert documented_default("extract", "--preset") == DEFAULT_PRESET
-    for command in ("extract", "pose-eval", "train"):
-        descriptor = "--model" if command == "train" else "--descriptor"
-        assert documented_default(command, descriptor) == DEFAULT_SETTINGS.descriptor, command
+    for command in ("extract", "pose-eval"):
+        assert documented_default(command, "--descriptor") == DEFAULT_SETTINGS.descriptor
+    assert documented_default("train", "--model") == TrainConfig().model
+    assert DEFAULT_SETTINGS.descriptor not in TRAINABLE
     for command in ("extract", "pose-eval"):
         assert documented_default(command, "--detector") == DEFAULT_SETTINGS.detector
         assert documented_default(command, "--max-keypoints") == str(DEFAULT_SETTINGS.max_keypoints)
