@@ -146,7 +146,7 @@ _SPECS = (
         "gift-xf-fast",
         "the default: XFeat on turned keypoint patches and 4 quarter-turn warps",
         LEARNED,
-        1.3e9,
+        0.5e9,
         3000,
         _GIFT_XF_FAST,
         compare=True,
