@@ -166,13 +166,13 @@ def stage_profile(model, image, keypoints, repeats: int) -> list[tuple[str, floa
     ``(stage, median seconds, GFLOP)`` with the FLOPs counted by PyTorch's
     FlopCounterMode (the jobs run in order for it: it counts in its own thread)."""
     xy, sizes, angles = keypoints.xy, keypoints.sizes, keypoints.angles
-    gfeats = model.window_features(image, xy, sizes, angles)
     stages = {
         "group features (warps, backbone, windows)": lambda: model.window_features(
             image, xy, sizes, angles
         ),
     }
     if model.embedder is not None:
+        gfeats = model.window_features(image, xy, sizes, angles)
         stages["group CNNs (embedder)"] = lambda: model.embedder(gfeats)
     if model.settings.patch is not None:
         stages["keypoint patches"] = lambda: model.patch_part(image, xy, sizes, angles)
@@ -255,9 +255,7 @@ def main() -> None:
     torch.manual_seed(0)
     model = build_model(architecture("gift")).eval()
     windowed = build_model(architecture("gift-dw")).eval()
-    on_xfeat, upright_xfeat, fast_xfeat = (
-        load_model(name)[0] for name in ("gift-xf", "gift-xf-s", "gift-xf-fast")
-    )
+    on_xfeat = {name: load_model(name)[0] for name in ("gift-xf", "gift-xf-s", "gift-xf-fast")}
     xfeat = XFeatDescriptor(*load_xfeat_net())
     xfeat_detector = XFeatDetector(max_keypoints=NUM_KEYPOINTS)
     cnn = model.extractor
@@ -317,10 +315,10 @@ def main() -> None:
                 args.repeats,
             ),
             "gift-xf describe (11x8 group, XFeat), fp32": timed(
-                lambda: model_descriptors(on_xfeat, image, dog), args.repeats
+                lambda: model_descriptors(on_xfeat["gift-xf"], image, dog), args.repeats
             ),
             "gift-xf-s describe (11x5 group), fp32": timed(
-                lambda: model_descriptors(upright_xfeat, image, dog), args.repeats
+                lambda: model_descriptors(on_xfeat["gift-xf-s"], image, dog), args.repeats
             ),
             "xfeat describe (at the DoG keypoints)": timed(
                 lambda: xfeat.describe(image, dog), args.repeats
@@ -336,21 +334,11 @@ def main() -> None:
     )
     describes = {
         name: functools.partial(model_descriptors, model, image, dog)
-        for name, model in (
-            ("gift-dw", windowed),
-            ("gift-xf", on_xfeat),
-            ("gift-xf-s", upright_xfeat),
-            ("gift-xf-fast", fast_xfeat),
-        )
+        for name, model in {"gift-dw": windowed, **on_xfeat}.items()
     }
     ratios = interleaved_ratios(describes, "gift-dw", max(3, args.repeats))
     profiles = {
-        name: stage_profile(model, image, dog, args.repeats)
-        for name, model in (
-            ("gift-xf", on_xfeat),
-            ("gift-xf-s", upright_xfeat),
-            ("gift-xf-fast", fast_xfeat),
-        )
+        name: stage_profile(model, image, dog, args.repeats) for name, model in on_xfeat.items()
     }
     rates = matmul_rates(args.repeats)
     matmul = max(rates.values())
@@ -395,7 +383,7 @@ def main() -> None:
         "(bars: AMX <= 0.33 and <= 150 ms; AVX-512-BF16 only <= 0.67)"
     )
     rounds = max(3, args.repeats)
-    for name in ("gift-xf", "gift-xf-s", "gift-xf-fast"):
+    for name in on_xfeat:
         median, low, high = ratios[name]
         bar = " (bar: <= 0.5)" if name == "gift-xf" else ""
         print(

@@ -110,10 +110,8 @@ class GIFTModel(LearnedModel):
         """The patches' own copy of the backbone (``patch.blocks`` trained for patches)."""
         patch_dim = self.extractor.out_channels if settings.patch else 0
         image_dim = self.extractor.out_channels if settings.image_share else 0
-        centres = len(settings.centre_references) or 1
-        group_dim = (
-            self.embedder.out_dim if self.embedder else centres * self.extractor.out_channels
-        )
+        centres = len(settings.centre_sizes) * self.extractor.out_channels
+        group_dim = self.embedder.out_dim if self.embedder else centres
         self.dim = patch_dim + image_dim + group_dim
 
     def forward(
@@ -179,7 +177,7 @@ class GIFTModel(LearnedModel):
         if window.mode == "fixed":
             return gfeats
         windows = []
-        for reference in self.settings.centre_references or (window.reference_size,):
+        for reference in self.settings.centre_sizes:
             placed = replace(window, reference_size=reference)
             starts = window_starts(placed, self.grid, grid.num_scales, sizes, angles, len(gfeats))
             scale_start, rot_start = (torch.from_numpy(x).to(device) for x in starts)
@@ -239,7 +237,7 @@ class GIFTModel(LearnedModel):
         windows' centre feature stands in for the embedding."""
         window = parts.window
         if self.embedder is None:  # the centre at each reference size, equal shares
-            count = len(self.settings.centre_references) or 1
+            count = len(self.settings.centre_sizes)
             centres = l2_normalize(window[:, :, :count, window.shape[3] // 2].float(), dim=1)
             embedded = centres.transpose(1, 2).flatten(1) / count**0.5
         elif in_jobs:

@@ -91,6 +91,12 @@ class ModelSettings:
         return self.centre_share < 1.0
 
     @property
+    def centre_sizes(self) -> tuple[float, ...]:
+        """The reference sizes the group centre is read at: ``centre_references``, else
+        the window's own."""
+        return self.centre_references or (self.window.reference_size,)
+
+    @property
     def own_weights(self) -> bool:
         """Whether anything of the model is trained here (else it is a pretrained
         backbone read as the settings say, with no weights file of its own)."""
