@@ -126,7 +126,7 @@ def test_train_distils_the_patch_block_alone(tmp_path: Path) -> None:
     assert "block_fusion.2.weight" in changed
     assert all(k.startswith("block_fusion.") and "running" not in k for k in changed), changed
     trained = json.loads(out.with_suffix(".train.json").read_text())
-    assert trained["config"]["distill_steps"] == 2 and trained["stage2_from"] == str(start)
+    assert trained["config"]["distill"]["steps"] == 2 and trained["stage2_from"] == str(start)
     again = torch.load(run("b"), weights_only=True)  # seeded: the same weights again
     assert all(torch.equal(again[k], v) for k, v in stored.items())
 

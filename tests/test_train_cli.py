@@ -79,7 +79,7 @@ def test_train_writes_loadable_weights_and_provenance(
         assert manifest[model]["settings"]["window"]["reference_size"] == 2.5
         assert loaded.settings.window.reference_size == 2.5
         assert loaded.settings.window.mode == window
-        assert config["window_mode"] == window
+        assert config["changes"]["window_mode"] == window
         assert config["sample"]["window_sizes"] == [2.0, 20.0]
     log = (tmp_path / "run" / "log.csv").read_text().splitlines()
     assert len(log) == 1 + 4  # header + 2 + 2 steps (vcnn: 4 steps of one stage)
@@ -255,7 +255,7 @@ def test_resume_takes_another_precision_and_settings_added_since(train_images, t
     _train([*common, *steps])
     # A run folder from before the half-octave settings existed: no such keys.
     config = json.loads((run / "config.json").read_text())
-    del config["window_scale_step"], config["window_depth"]
+    del config["changes"]["window_scale_step"], config["changes"]["window_depth"]
     (run / "config.json").write_text(json.dumps(config, indent=2))
     result = CliRunner().invoke(cli, ["train", *common, *steps, "--resume", *TINY])
     assert result.exit_code == 0, result.output

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -28,7 +29,13 @@ from giftcli.training.samples import (
     simulate_detections,
 )
 from giftcli.training.schedule import exclusion_radius, learning_rate
-from giftcli.training.train_config import TrainConfig
+from giftcli.training.train_config import (
+    DistillConfig,
+    ModelChanges,
+    Stage2Config,
+    TrainConfig,
+    TrainConfigError,
+)
 from giftcli.training.triplet_loss import exclusion_mask, mine_violator, triplet_loss
 
 
@@ -275,9 +282,48 @@ def test_stage2_distances_are_those_of_the_descriptors_describe_writes(tmp_path,
     np.testing.assert_allclose(d_pos2.numpy(), ((e0 - e1) ** 2).sum(1), atol=1e-4)
 
 
-def test_a_model_without_group_cnns_is_not_trained():
-    """A centre share of 1 (``gift-xf-fast``'s) leaves stage 2 nothing; the library says so
-    before a run starts (the CLI's range already stops at 1)."""
-    with pytest.raises(ValueError, match="no group CNNs to train"):
-        TrainConfig(model="gift-xf", centre_share=1.0).checked_settings()
-    assert TrainConfig(model="gift-xf", centre_share=0.5).checked_settings().embeds
+@pytest.mark.parametrize(
+    ("config", "stage1_from", "stage2_from", "message"),
+    [
+        (TrainConfig(model="gift-xf", changes=ModelChanges(centre_share=1.0)), None, None,
+         "no group CNNs to train"),
+        (TrainConfig(model="vcnn", changes=ModelChanges(centre_share=0.5)), None, None,
+         "no group embedder"),
+        (TrainConfig(model="gift", changes=ModelChanges(window_depth=4)), None, None,
+         "fixed group windows"),
+        (TrainConfig(model="gift-xf"), Path("s1.pt"), None, "no stage 1 to take"),
+        (TrainConfig(model="gift-xf", stage2=Stage2Config(freeze_embedder=True)), None, None,
+         "nothing to train"),
+        (TrainConfig(model="gift-xf", stage2=Stage2Config(tune_blocks=("block5",),
+         freeze_embedder=True)), None, None, "must come from a trained one"),
+        (TrainConfig(model="gift-dw", distill=DistillConfig(steps=5)), None, None,
+         "this model has none"),
+        (TrainConfig(model="gift-dw", distill=DistillConfig(blocks=("block5",))), None, None,
+         "no patch backbone"),
+        (TrainConfig(model="gift-xf-fast"), None, None, "unknown model"),
+    ],
+)  # fmt: skip
+def test_a_run_that_does_not_fit_its_model_is_refused(config, stage1_from, stage2_from, message):
+    """The library checks a run once, before anything is written: a centre share of 1
+    (``gift-xf-fast``'s) leaves stage 2 nothing, each stage's options need a model that
+    has what they train."""
+    with pytest.raises(TrainConfigError, match=message):
+        config.checked_settings(stage1_from, stage2_from)
+
+
+def test_a_run_s_config_keeps_each_stage_s_part_apart():
+    """The shared settings at the top, each stage's own under its name, the architecture's
+    changes under ``changes``; the changes and tuned blocks reach the model's settings."""
+    config = TrainConfig(
+        model="gift-xf",
+        changes=ModelChanges(centre_share=0.5, window_depth=6),
+        stage2=Stage2Config(steps=7, tune_blocks=("block5",)),
+    )
+    settings = config.checked_settings()
+    assert settings.embeds and settings.centre_share == 0.5 and settings.window.depth == 6
+    assert settings.tuned_blocks == ("block5",)
+    d = config.to_dict()
+    assert d["stage2"]["steps"] == 7 and d["stage1"]["steps"] == 1000 and d["distill"]["steps"] == 0
+    assert d["changes"]["centre_share"] == 0.5 and d["validation"]["every"] == 200
+    assert config.plain_steps == 1007
+    assert TrainConfig().checked_settings() == architecture(TrainConfig().model)

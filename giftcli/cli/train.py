@@ -322,7 +322,15 @@ def train(
     from ..model.precision import resolve_precision
     from ..runtime.devices import resolve_device
     from ..training.samples import SampleConfig
-    from ..training.train_config import TrainConfig
+    from ..training.train_config import (
+        DistillConfig,
+        ModelChanges,
+        Stage1Config,
+        Stage2Config,
+        TrainConfig,
+        TrainConfigError,
+        ValidationConfig,
+    )
     from ..training.trainer import Trainer
 
     setup_logging(quiet)
@@ -335,26 +343,10 @@ def train(
     sizes = DOG_SIZES if window_sizes is None else _window_sizes(window_sizes)
     config = TrainConfig(
         model=model,
-        stage1_steps=stage1_steps,
-        stage2_steps=stage2_steps,
         batch_size=batch_size,
         seed=seed,
-        val_every=val_every,
         checkpoint_every=checkpoint_every,
         mining=mining,
-        window_mode=window_mode,
-        window_reference_size=window_reference_size,
-        window_scale_step=window_scale_step,
-        window_blur=window_blur,
-        window_depth=window_depth,
-        centre_share=centre_share,
-        tune_blocks=tune_blocks,
-        backbone_lr_scale=backbone_lr_scale,
-        loss_on=loss_on,
-        freeze_embedder=freeze_embedder,
-        distill_steps=distill_steps,
-        distill_lr=distill_lr,
-        distill_blocks=distill_blocks,
         precision=resolve_precision(precision, resolve_device(device)),
         sample=SampleConfig(
             width=width,
@@ -365,21 +357,38 @@ def train(
             window_noise=window_noise,
             window_sizes=sizes,
         ),
+        validation=ValidationConfig(every=val_every),
+        changes=ModelChanges(
+            window_mode=window_mode,
+            window_reference_size=window_reference_size,
+            window_scale_step=window_scale_step,
+            window_blur=window_blur,
+            window_depth=window_depth,
+            centre_share=centre_share,
+        ),
+        stage1=Stage1Config(steps=stage1_steps),
+        stage2=Stage2Config(
+            steps=stage2_steps,
+            tune_blocks=tune_blocks,
+            backbone_lr_scale=backbone_lr_scale,
+            loss_on=loss_on,
+            freeze_embedder=freeze_embedder,
+        ),
+        distill=DistillConfig(steps=distill_steps, lr=distill_lr, blocks=distill_blocks),
     )
     try:
-        config.checked_settings(stage1_from, stage2_from)
-    except ValueError as e:  # options the model does not have, or files it cannot use
+        trainer = Trainer(
+            config,
+            [image_dir / n for n in names],
+            run_dir or Path("runs") / model,
+            resolve_device(device),
+            val_dir=val_dir,
+            stage1_from=stage1_from,
+            stage2_from=stage2_from,
+            progress=not quiet,
+        )
+    except TrainConfigError as e:  # options the model does not have, or files it cannot use
         usage_error(f"--model {model}: {e}")
-    trainer = Trainer(
-        config,
-        [image_dir / n for n in names],
-        run_dir or Path("runs") / model,
-        resolve_device(device),
-        val_dir=val_dir,
-        stage1_from=stage1_from,
-        stage2_from=stage2_from,
-        progress=not quiet,
-    )
     result = trainer.train(output, resume=resume)
     logger.info(
         "wrote %s (sha256 %s); validation %s",

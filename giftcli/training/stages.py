@@ -129,7 +129,7 @@ class StageRunner:
         self, stage: Stage, done: int, best: float | None
     ) -> tuple[float | None, float | None]:
         """Validate when due; keeps the weights of a new best. Returns (score, best)."""
-        due = done % self.config.val_every == 0 or done == stage.steps
+        due = done % self.config.validation.every == 0 or done == stage.steps
         if stage.describe is None or not due:
             return None, best
         stage.module.eval()

@@ -110,7 +110,9 @@ class Trainer:
         per_split: dict[str, list] = {}
         for p in pairs:
             per_split.setdefault(p.split, []).append(p)
-        return [p for ps in per_split.values() for p in ps[: self.config.val_pairs_per_split]]
+        return [
+            p for ps in per_split.values() for p in ps[: self.config.validation.pairs_per_split]
+        ]
 
     # ----------------------------------------------------------------- validation
     def validate(self, name: str, describe) -> float | None:
@@ -122,7 +124,7 @@ class Trainer:
 
         report = evaluate_pck(
             self.val_pairs,
-            DoGDetector(max_keypoints=self.config.val_keypoints),
+            DoGDetector(max_keypoints=self.config.validation.keypoints),
             [_StageDescriptor(name, describe)],
         )
         summary = report.summary()[name]
@@ -199,7 +201,7 @@ class Trainer:
             PLAIN_KIND,
             model,
             model.parameters(),
-            cfg.stage1_steps + cfg.stage2_steps,
+            cfg.plain_steps,
             self._triplet_steps(
                 PLAIN_KIND, lambda s, r, m, _: vcnn_terms(model, s, r, m, self.device)
             ),
@@ -213,7 +215,7 @@ class Trainer:
             "stage1",
             extractor,
             extractor.parameters(),
-            self.config.stage1_steps,
+            self.config.stage1.steps,
             self._triplet_steps(
                 "stage1",
                 lambda s, r, m, _: stage1_terms(extractor, s, GIFT_GRID, r, m, self.device, dtype),
@@ -231,21 +233,21 @@ class Trainer:
             trained = TunedBlocks(model.extractor.net, self.settings.tuned_blocks, model.embedder)
             blocks = {
                 "params": list(trained.blocks.parameters()),
-                "lr_scale": cfg.backbone_lr_scale,
+                "lr_scale": cfg.stage2.backbone_lr_scale,
             }
-            params = [blocks] if cfg.freeze_embedder else [*params, blocks]
-            model.embedder.requires_grad_(not cfg.freeze_embedder)
+            params = [blocks] if cfg.stage2.freeze_embedder else [*params, blocks]
+            model.embedder.requires_grad_(not cfg.stage2.freeze_embedder)
             trained.blocks.requires_grad_(True)
             logger.info(
                 "stage 2 also tunes XFeat's %s at %g x the learning rate",
                 ", ".join(self.settings.tuned_blocks),
-                cfg.backbone_lr_scale,
+                cfg.stage2.backbone_lr_scale,
             )
         return Stage(
             "stage2",
             trained,
             params,
-            cfg.stage2_steps,
+            cfg.stage2.steps,
             self._triplet_steps(
                 "stage2",
                 lambda s, r, m, side: stage2_terms(model, s, r, m, side, cfg.sample, self.device),
@@ -273,10 +275,10 @@ class Trainer:
             "distill",
             trained,
             trained.parameters(),
-            cfg.distill_steps,
+            cfg.distill.steps,
             self._distillation_steps(model),
             self._describer(model),
-            lr_at=lambda step, total: cfg.distill_lr,
+            lr_at=lambda step, total: cfg.distill.lr,
         )
 
     def _backbone(self, model, published, dtype: torch.dtype, resume: bool) -> float | None:
@@ -326,7 +328,7 @@ class Trainer:
         cfg = self.config
         torch.manual_seed(cfg.seed)
         trained_settings = self.settings
-        if cfg.loss_on == "embedding" and self.settings.kind == GROUP_KIND:
+        if cfg.stage2.loss_on == "embedding" and self.settings.kind == GROUP_KIND:
             trained_settings = replace(self.settings, centre_share=0.0, patch=None, image_share=0.0)
         dtype = DTYPES[cfg.precision]
         model = build_model(trained_settings).to(self.device).set_precision(dtype)
@@ -347,7 +349,7 @@ class Trainer:
             scores["stage2"] = self.stages.run_stage(self._stage2(model), resume)
         if trained_settings is not self.settings:
             model = self._read_as_architecture(model, published).set_precision(dtype)
-        if cfg.distill_steps:
+        if cfg.distill.steps:
             stage = self._distillation_stage(model)
             scores["distill"] = self.stages.run_stage(stage, resume)
         model.eval()
