@@ -115,6 +115,14 @@ def _window_sizes(value: str) -> tuple[float, ...]:
     "the weights file then carries each) [default: the architecture's, block_fusion]",
 )
 @click.option(
+    "--distill-teacher-patch",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="distillation's targets: 0, XFeat's features on the whole image; N, XFeat's "
+    "features on N px patches of the same extent (gift-xf-lite: 64)",
+)
+@click.option(
     "--stage1-steps",
     type=click.IntRange(min=0),
     default=1000,
@@ -289,6 +297,7 @@ def train(
     distill_steps: int,
     distill_lr: float,
     distill_blocks: tuple[str, ...],
+    distill_teacher_patch: int,
     stage1_steps: int,
     stage2_steps: int,
     batch_size: int,
@@ -374,7 +383,12 @@ def train(
             loss_on=loss_on,
             freeze_embedder=freeze_embedder,
         ),
-        distill=DistillConfig(steps=distill_steps, lr=distill_lr, blocks=distill_blocks),
+        distill=DistillConfig(
+            steps=distill_steps,
+            lr=distill_lr,
+            blocks=distill_blocks,
+            teacher_patch=distill_teacher_patch,
+        ),
     )
     try:
         trainer = Trainer(

@@ -15,6 +15,7 @@ from .group_sampling import GIFT_GRID, GIFT_R_GRID, GroupGrid
 from .group_windows import GroupWindow
 from .keypoint_patches import PatchReading
 from .model_settings import GROUP_KIND, PLAIN_KIND, ModelSettings
+from .xfeat import DESCRIPTOR_BLOCKS as XFEAT_BLOCKS
 from .xfeat import XFEAT
 
 LEARNED, XFEAT_PEER, SIFT_PEER = "learned", XFEAT, "sift"
@@ -97,6 +98,10 @@ _GIFT_XF_FAST = ModelSettings(
     patch=PatchReading(size=64, extent=8.0, share=0.6),
     centre_references=(3.0, 6.0),
 )
+_GIFT_XF_LITE = replace(
+    _GIFT_XF_FAST,
+    patch=PatchReading(size=32, extent=8.0, share=0.6, blocks=XFEAT_BLOCKS),
+)
 _GIFT_XF_S = replace(
     _GIFT_XF,
     window=replace(_GIFT_XF.window, mode="scale"),
@@ -150,6 +155,13 @@ _SPECS = (
         3000,
         _GIFT_XF_FAST,
         compare=True,
+    ),
+    _learned(
+        "gift-xf-lite",
+        "gift-xf-fast on 32 px patches, read by a network distilled from its 64 px ones",
+        _GIFT_XF_LITE,
+        0.5e9,
+        3000,
     ),
     _learned(
         "gift-xf-s",

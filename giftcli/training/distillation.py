@@ -1,11 +1,12 @@
-"""Distillation of a keypoint-patch backbone: the patches learn the whole image's feature.
+"""Distillation of a keypoint-patch backbone: the patches learn a teacher's feature.
 
 A keypoint patch (giftcli/model/keypoint_patches.py) bounds the context that XFeat's
 feature sees, which is what keeps it under a zoom into a crop; the published XFeat, run
 on the whole image, is what learned from real multi-view photos. The distillation stage
 trains the ``patch.blocks`` of the model's patch backbone (a copy of the published one,
 its BatchNorm statistics kept) so that its feature on each keypoint's patch gives the
-published feature of the same point on the whole image.
+teacher's feature of the same point: the published XFeat's on the whole image, or its
+feature on a larger patch of the same extent (a student on smaller, cheaper patches).
 
 One step: one training image (a :data:`giftcli.data.synthetic_views.SYNTHETIC_SIZE`
 centre crop), its :data:`KEYPOINTS` strongest DoG keypoints (positions deduplicated;
@@ -25,7 +26,7 @@ keypoint the class.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +43,7 @@ from ..data.synthetic_views import (
 from ..features.detectors import DoGDetector
 from ..io.images import read_image
 from ..model.descriptor_models import GIFTModel
+from ..model.keypoint_patches import patch_features
 from ..model.xfeat import image_descriptors
 from ..types import Keypoints
 from .homography_modes import local_scale_rotation
@@ -70,8 +72,12 @@ class DistillationImage:
     targets: torch.Tensor
 
 
-def distillation_images(model: GIFTModel, paths: list[Path]) -> list[DistillationImage]:
-    """The usable training images, with the targets of the model's warps' backbone."""
+def distillation_images(
+    model: GIFTModel, paths: list[Path], teacher_patch: int = 0
+) -> list[DistillationImage]:
+    """The usable training images, with the targets of the model's warps' backbone (the
+    published XFeat): its feature on the whole image, or with ``teacher_patch`` on each
+    keypoint's patch of that many px (the model's extent, turned as its patches turn)."""
     detector = DoGDetector(max_keypoints=KEYPOINTS)
     out = []
     for path in paths:
@@ -82,7 +88,7 @@ def distillation_images(model: GIFTModel, paths: list[Path]) -> list[Distillatio
         if len(keypoints) < MIN_KEYPOINTS:
             continue
         with torch.no_grad():
-            targets = image_descriptors(model.extractor.net, image, keypoints.xy)
+            targets = _targets(model, image, keypoints, teacher_patch)
         out.append(DistillationImage(image, keypoints, targets))
     logger.info(
         "distillation: %d of %d images have %d+ DoG keypoints",
@@ -91,6 +97,16 @@ def distillation_images(model: GIFTModel, paths: list[Path]) -> list[Distillatio
         MIN_KEYPOINTS,
     )
     return out
+
+
+def _targets(
+    model: GIFTModel, image: np.ndarray, keypoints: Keypoints, teacher_patch: int
+) -> torch.Tensor:
+    if not teacher_patch:
+        return image_descriptors(model.extractor.net, image, keypoints.xy)
+    reading = replace(model.settings.patch, size=teacher_patch, blocks=())
+    angles = keypoints.angles if model.patches_turn else None
+    return patch_features(model.extractor, image, keypoints.xy, keypoints.sizes, angles, reading)
 
 
 def distillation_loss(

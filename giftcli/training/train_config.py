@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from ..model.keypoint_patches import PATCH_MULTIPLE
 from ..model.model_settings import GROUP_KIND, ModelSettings
 from ..model.registry import PAPER_DESCRIPTOR, TRAINABLE, architecture
 from .samples import SampleConfig
@@ -112,6 +113,9 @@ class DistillConfig:
     blocks: tuple[str, ...] = ()
     """The blocks trained (:data:`giftcli.model.xfeat.DESCRIPTOR_BLOCKS`); none keeps the
     architecture's."""
+    teacher_patch: int = 0
+    """The targets: 0, the published backbone's feature on the whole image; N, its feature
+    on each keypoint's N px patch of the same extent (a student on smaller patches)."""
 
 
 @dataclass
@@ -168,8 +172,10 @@ class TrainConfig:
         if self.model not in TRAINABLE:
             raise TrainConfigError(f"unknown model {self.model!r}; choose from {sorted(TRAINABLE)}")
         settings = self.model_settings()
-        if settings.kind == GROUP_KIND and not settings.embeds:
+        if settings.kind == GROUP_KIND and not settings.embeds and not self.distill.steps:
             raise TrainConfigError("a centre share of 1 leaves no group CNNs to train")
+        if stage2_from is not None and settings.kind == GROUP_KIND and not settings.embeds:
+            raise TrainConfigError("it has no group CNNs to take from a file")
         if stage1_from is not None and settings.pretrained_backbone:
             raise TrainConfigError("its backbone is pretrained (XFeat): it has no stage 1 to take")
         if self.stage2.freeze_embedder and not settings.tuned_blocks:
@@ -180,6 +186,14 @@ class TrainConfig:
             raise TrainConfigError("a frozen embedder must come from a trained one (stage2_from)")
         if self.distill.steps and not (settings.patch is not None and settings.patch.blocks):
             raise TrainConfigError("distillation trains a patch backbone, and this model has none")
+        teacher = self.distill.teacher_patch
+        if teacher and not self.distill.steps:
+            raise TrainConfigError("a teacher patch is what distillation learns: give it steps")
+        if teacher and (teacher % PATCH_MULTIPLE or teacher <= settings.patch.size):
+            raise TrainConfigError(
+                f"a teacher patch must be a multiple of {PATCH_MULTIPLE} px larger than the "
+                f"model's {settings.patch.size} px, got {teacher}"
+            )
         return settings
 
     def to_dict(self) -> dict:

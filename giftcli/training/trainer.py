@@ -177,7 +177,9 @@ class Trainer:
 
         def step_loss(step: int, steps: int) -> tuple[torch.Tensor, int, None]:
             if not items:
-                items.extend(distillation_images(model, self.image_paths))
+                items.extend(
+                    distillation_images(model, self.image_paths, cfg.distill.teacher_patch)
+                )
                 if not items:
                     raise ValueError(
                         f"no training image has {MIN_KEYPOINTS}+ DoG keypoints to distil on"
@@ -346,7 +348,8 @@ class Trainer:
                 scores["stage1"] = stage1
             if self.stage2_from is not None:
                 self._start_stage2_from(model)
-            scores["stage2"] = self.stages.run_stage(self._stage2(model), resume)
+            if self.settings.embeds:  # a model without group CNNs is only distilled
+                scores["stage2"] = self.stages.run_stage(self._stage2(model), resume)
         if trained_settings is not self.settings:
             model = self._read_as_architecture(model, published).set_precision(dtype)
         if cfg.distill.steps:
