@@ -86,6 +86,29 @@ def test_distillation_brings_the_patch_features_to_the_whole_image_ones(tmp_path
     assert all(torch.equal(v, published[k]) for k, v in model.extractor.net.state_dict().items())
 
 
+def test_a_student_on_small_patches_learns_the_large_patches_features(tmp_path: Path) -> None:
+    """``gift-xf-lite``'s targets with a 64 px teacher are the published XFeat's features on
+    ``gift-xf-fast``'s 64 px patches (same extent, same turns) exactly; its own 32 px
+    patches start elsewhere."""
+    path = tmp_path / "texture.png"
+    cv2.imwrite(str(path), make_texture(360, 480, seed=51))
+    published, _ = load_xfeat_state()
+    student, teacher = (
+        build_model(architecture("gift-xf-lite")),
+        build_model(architecture("gift-xf-fast")),
+    )
+    for model in (student, teacher):
+        model.extractor.net.load_state_dict(published)
+    student.patch_extractor.net.load_state_dict(published)
+    (item,) = distillation_images(student.eval(), [path], teacher_patch=64)
+    kp = item.keypoints
+    with torch.no_grad():
+        expected = teacher.eval().patch_part(item.image, kp.xy, kp.sizes, kp.angles)
+        own = student.patch_part(item.image, kp.xy, kp.sizes, kp.angles)
+    torch.testing.assert_close(item.targets, expected, atol=1e-6, rtol=0)
+    assert (own * expected).sum(1).mean() < 0.95
+
+
 def gift_xf_file(folder: Path) -> Path:
     torch.manual_seed(3)
     path = folder / "gift-xf.pt"

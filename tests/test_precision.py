@@ -68,6 +68,7 @@ run with ``make test-slow``, ``gift`` and ``vcnn`` in every run."""
         "gift",
         pytest.param("gift-r", marks=EMULATED_BF16),
         "vcnn",
+        pytest.param("gift-xf-fast", marks=EMULATED_BF16),  # XFeat's network under autocast
     ],
 )
 def test_bf16_descriptors_agree_with_fp32(name, pair):

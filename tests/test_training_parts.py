@@ -301,6 +301,12 @@ def test_stage2_distances_are_those_of_the_descriptors_describe_writes(tmp_path,
         (TrainConfig(model="gift-dw", distill=DistillConfig(blocks=("block5",))), None, None,
          "no patch backbone"),
         (TrainConfig(model="gift-xf-fast"), None, None, "unknown model"),
+        (TrainConfig(model="gift-xf-lite", distill=DistillConfig(teacher_patch=64)), None, None,
+         "give it steps"),
+        (TrainConfig(model="gift-xf-lite", distill=DistillConfig(steps=5, teacher_patch=32)),
+         None, None, "larger than the model's 32 px"),
+        (TrainConfig(model="gift-xf-lite", distill=DistillConfig(steps=5)), None,
+         Path("w.pt"), "no group CNNs to take"),
     ],
 )  # fmt: skip
 def test_a_run_that_does_not_fit_its_model_is_refused(config, stage1_from, stage2_from, message):
@@ -327,3 +333,5 @@ def test_a_run_s_config_keeps_each_stage_s_part_apart():
     assert d["changes"]["centre_share"] == 0.5 and d["validation"]["every"] == 200
     assert config.plain_steps == 1007
     assert TrainConfig().checked_settings() == architecture(TrainConfig().model)
+    lite = TrainConfig(model="gift-xf-lite", distill=DistillConfig(steps=5, teacher_patch=64))
+    assert not lite.checked_settings().embeds  # distillation alone trains it

@@ -211,7 +211,14 @@ class GIFTModel(LearnedModel):
         turned = angles if self.patches_turn else None
         backbone = self.patch_extractor or self.extractor
         return patch_features(
-            backbone, image, keypoints, diameters, turned, reading, trains(backbone)
+            backbone,
+            image,
+            keypoints,
+            diameters,
+            turned,
+            reading,
+            trains(backbone),
+            self.compute_dtype,
         )
 
     @property

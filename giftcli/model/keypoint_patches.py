@@ -140,10 +140,12 @@ def patch_features(
     angles_deg: np.ndarray | None,
     reading: PatchReading,
     grad: bool = False,
+    dtype: torch.dtype = torch.float32,
 ) -> torch.Tensor:
     """(N, C) unit features: ``backbone`` (an :class:`giftcli.model.xfeat.XFeatBackbone`)
     at the centre of each keypoint's patch (the mean of the four map cells around it),
-    on the backbone's device; with ``grad``, differentiable in its trainable weights."""
+    on the backbone's device, computed in ``dtype``; with ``grad``, differentiable in its
+    trainable weights."""
     device = next(backbone.parameters()).device
     size = min(PATCH_BATCH, max(1, -(-len(xy) // job_slots(device))))  # a batch per slot
     pyramid = gray_pyramid(image, reading.size // 4)
@@ -153,7 +155,8 @@ def patch_features(
         turns = None if angles_deg is None else angles_deg[part]
         patches = cut_patches(pyramid, xy[part], diameters[part], turns, reading)
         batch = torch.from_numpy(patches).to(device)[:, None]
-        cells = backbone((batch * 255.0 - 127.0) / 128.0, centre=True)  # normalize_image's
+        normalized = ((batch * 255.0 - 127.0) / 128.0).to(dtype)  # normalize_image's
+        cells = backbone(normalized, centre=True)
         return l2_normalize(cells.mean((2, 3)))
 
     with torch.set_grad_enabled(grad):  # batches side by side in threads, without grad

@@ -263,10 +263,12 @@ class XFeatBackbone(nn.Module):
     Takes :func:`giftcli.model.networks.normalize_image` output (``(x - 127) / 128``),
     maps it back to XFeat's [0, 1] input exactly, normalises it as XFeat does, pads the
     bottom and right with zeros (the image's mean) to multiples of 32 px, and returns the
-    L2-normalised 64-d map at 1/8 in float32 (it always computes in float32).
+    L2-normalised 64-d map at 1/8 in float32. Its precision is its input's: a bfloat16
+    input runs the convolutions in bfloat16 (autocast: the float32 weights cast per call),
+    the input normalisation and the output's L2 normalisation in float32.
 
     Shape:
-        - Input: (B, 3, H, W) normalised images, any float dtype.
+        - Input: (B, 3, H, W) normalised images, float32 or bfloat16.
         - Output: (B, 64, ceil32(H) / 8, ceil32(W) / 8) float32.
     """
 
@@ -292,4 +294,7 @@ class XFeatBackbone(nn.Module):
         pad_h, pad_w = -h % INPUT_MULTIPLE, -w % INPUT_MULTIPLE
         if pad_h or pad_w:  # zeros: the image's mean, as the convolutions' own padding
             normalized = F.pad(normalized, (0, pad_w, 0, pad_h))
-        return l2_normalize(net.descriptor_map(normalized, centre))
+        bf16 = x.dtype == torch.bfloat16
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=bf16):
+            fmap = net.descriptor_map(normalized, centre)
+        return l2_normalize(fmap.float())
