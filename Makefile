@@ -115,5 +115,7 @@ train: install data
 	$(TRAIN) --model gift-xf-s --stage2-from weights/gift-xf.pt --stage2-steps 0 \
 		--distill-steps 3000 --distill-lr 1e-4 --val-every 500 \
 		-o weights/gift-xf-s.pt --run-dir runs/gift-xf-s
+	$(TRAIN) --model gift-xf-lite --stage2-steps 0 --distill-steps 2400 --distill-teacher-patch 64 \
+		--distill-lr 1e-4 --val-every 400 -o weights/gift-xf-lite.pt --run-dir runs/gift-xf-lite
 	$(TRAIN) --model vcnn --stage2-steps 1600 --val-every 1100 --mining random --motion wide-half \
 		-o weights/vcnn.pt --run-dir runs/vcnn-w

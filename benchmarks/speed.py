@@ -10,12 +10,14 @@ by side in threads (giftcli/runtime/thread_jobs.py) and with PyTorch's InstanceN
 instead of the fused native kernel (giftcli/model/fused_norm.py), gift-xf (the same group on
 XFeat's backbone, and its upright counterpart gift-xf-s), XFeat alone (its descriptors at the
 keypoints, and its own detect + describe), OpenCV SIFT, and the machine's
-float32 matmul rate. gift-xf, gift-xf-s and gift-xf-fast (gift-xf's patch and group centre on
-4 quarter turns, no group CNNs) are also profiled stage by stage (the stages of their
+float32 matmul rate. gift-xf, gift-xf-s, gift-xf-fast (gift-xf's patch and group centre on
+4 quarter turns, no group CNNs) and gift-xf-lite (gift-xf-fast on 32 px patches) are also
+profiled stage by stage (the stages of their
 describe step, each timed and its FLOPs counted, their rate set against the matmul rate).
-Their time over gift-dw's is timed apart, the describes in turn round by round (a single
-row drifts over a run on a shared machine). The CNN's FLOPs are counted from its layer
-shapes. gift and gift-dw have seeded random weights, the XFeat-based ones the shipped
+The default's describe is set against SIFT's detect + describe (in bf16 too where the CPU
+has bf16 units). Their time over gift-dw's is timed apart, the describes in turn round by
+round (a single row drifts over a run on a shared machine). The CNN's FLOPs are counted
+from its layer shapes. gift and gift-dw have seeded random weights, the XFeat-based ones the shipped
 weights: speed does not depend on them.
 Then the folder throughput: whole ``gift extract`` processes (start-up included) over
 ``--folder-images`` 480x360 photos from data/ for the default descriptor, XFeat (at the
@@ -253,13 +255,18 @@ def main() -> None:
         raise SystemExit(f"{IMAGE}: only {len(keypoints)} DoG keypoints, {NUM_KEYPOINTS} needed")
     dog = DoGDetector(max_keypoints=NUM_KEYPOINTS).detect(image)
     torch.manual_seed(0)
+    bf16 = torch.bfloat16
     model = build_model(architecture("gift")).eval()
     windowed = build_model(architecture("gift-dw")).eval()
-    on_xfeat = {name: load_model(name)[0] for name in ("gift-xf", "gift-xf-s", "gift-xf-fast")}
+    on_xfeat = {
+        name: load_model(name)[0]
+        for name in ("gift-xf", "gift-xf-s", "gift-xf-fast", "gift-xf-lite")
+    }
+    default = load_model(DEFAULT_SETTINGS.descriptor)[0]
+    default_bf16 = copy.deepcopy(default).set_precision(bf16) if cpu_has_native_bf16() else None
     xfeat = XFeatDescriptor(*load_xfeat_net())
     xfeat_detector = XFeatDetector(max_keypoints=NUM_KEYPOINTS)
     cnn = model.extractor
-    bf16 = torch.bfloat16
     model_bf16 = copy.deepcopy(model).set_precision(bf16)
     windowed_bf16 = copy.deepcopy(windowed).set_precision(bf16)
     warps = warp_group(image, keypoints, GIFT_GRID)
@@ -319,6 +326,18 @@ def main() -> None:
             ),
             "gift-xf-s describe (11x5 group), fp32": timed(
                 lambda: model_descriptors(on_xfeat["gift-xf-s"], image, dog), args.repeats
+            ),
+            f"{DEFAULT_SETTINGS.descriptor} describe (the default), fp32": timed(
+                lambda: model_descriptors(default, image, dog), args.repeats
+            ),
+            **(
+                {
+                    f"{DEFAULT_SETTINGS.descriptor} describe (the default), bf16": timed(
+                        lambda: model_descriptors(default_bf16, image, dog), args.repeats
+                    )
+                }
+                if default_bf16 is not None
+                else {}
             ),
             "xfeat describe (at the DoG keypoints)": timed(
                 lambda: xfeat.describe(image, dog), args.repeats
@@ -382,6 +401,9 @@ def main() -> None:
         f"bf16 describe: {1e3 * bf16_total:.0f} ms = {bf16_total / fp32_total:.2f} of fp32 "
         "(bars: AMX <= 0.33 and <= 150 ms; AVX-512-BF16 only <= 0.67)"
     )
+    for label, (median, _) in rows.items():
+        if label.startswith(f"{DEFAULT_SETTINGS.descriptor} describe (the default)"):
+            print(f"{label} / SIFT's detect + describe: {median / sift_median:.1f}x (bar: <= 4)")
     rounds = max(3, args.repeats)
     for name in on_xfeat:
         median, low, high = ratios[name]
@@ -395,6 +417,9 @@ def main() -> None:
             f"folder throughput, gift extract ({args.folder_images} photos 480x360, "
             f"{NUM_KEYPOINTS} DoG, whole process), {label}: {rate:.2f} images/s"
         )
+    if throughput:
+        ratio = throughput[f"{DEFAULT_SETTINGS.descriptor} (the default)"] / throughput["sift"]
+        print(f"folder throughput, the default / SIFT's: {ratio:.2f} (bar: >= 0.33)")
 
 
 if __name__ == "__main__":

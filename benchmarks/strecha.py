@@ -56,6 +56,7 @@ from giftcli.evaluation.model_alignment import camera_errors
 from giftcli.evaluation.pose_eval import PoseEvalConfig, evaluate_poses
 from giftcli.evaluation.pose_metrics import PairResult, pose_auc
 from giftcli.evaluation.rolled_views import rolled_name, write_rolled_sequence
+from giftcli.features.descriptors import load_descriptor
 from giftcli.features.presets import DEFAULT_SETTINGS, ExtractSettings
 from giftcli.io.features_file import H5FeatureSink, read_features
 from giftcli.io.h5_reading import read_attrs
@@ -176,15 +177,19 @@ def evaluate_descriptor(
     pairs: dict[str, Path],
     work: Path,
     config: PoseEvalConfig,
+    identity: dict,
     with_rolled: bool = True,
 ) -> dict:
-    """Upright (and rolled) poses and a reconstruction of one sequence with one descriptor.
+    """Upright (and rolled) poses and a reconstruction of one sequence with one descriptor
+    (``identity``: :func:`descriptor_identity`).
 
     The upright run extracts every image of ``rolled`` (the sequence and its rolled
     copies) once; the rolled run and the reconstruction reuse its features. The figures
-    are kept in ``work/figures.json`` and reused by a run with the same settings.
+    are kept in ``work/figures.json`` and reused by a run with the same settings and the
+    same descriptor; with others, the work folder is made anew.
     """
     settings = {
+        "descriptor": identity,
         "extraction": vars(config.extraction),
         "estimator": config.estimator,
         "threshold_px": config.threshold_px,
@@ -196,6 +201,8 @@ def evaluate_descriptor(
         kept = json.loads(cache.read_text())
         if kept["settings"] == settings and ("rolled" in kept["figures"] or not with_rolled):
             return kept["figures"]
+        if kept["settings"] != settings:  # features of another descriptor: none reused
+            shutil.rmtree(work)
     image_dir, truth = load_ground_truth(sequence)
     upright = evaluate_poses(rolled, work / "upright", replace(config, pairs=pairs["upright"]))
     figures = {"upright": pair_figures(upright.results, sorted(truth))}
@@ -226,6 +233,14 @@ def evaluate_descriptor(
         figures["reconstruction"] = model_figures(model, truth)
     atomic_write_text(cache, json.dumps({"settings": settings, "figures": figures}) + "\n")
     return figures
+
+
+def descriptor_identity(name: str, weights: Path | None) -> dict:
+    """What makes a descriptor's features what they are: its weights' sha256 and, for a
+    learned one, its model's settings (shares and readings included)."""
+    descriptor = load_descriptor(name, "cpu", weights, "fp32")
+    model = getattr(descriptor, "model", None)
+    return {"sha256": descriptor.sha256, "settings": model.settings.to_dict() if model else None}
 
 
 def colmap_sift(sequence: Path, work: Path) -> dict:
@@ -434,13 +449,14 @@ def main(
             config = PoseEvalConfig(
                 extraction=settings, weights=weights, device=device, precision=precision
             )
+            identity = descriptor_identity(descriptor, weights)
             for name, folder in folders.items():
                 if not quiet:
                     click.echo(f"strecha: {descriptor}: {name}", err=True)
                 rolled, pairs = prepared[name]
                 work = results / f"{descriptor}-{resize_max}px-{max_keypoints}" / name
                 table.setdefault(descriptor, {})[name] = evaluate_descriptor(
-                    folder, rolled, pairs, work, config, with_rolled
+                    folder, rolled, pairs, work, config, identity, with_rolled
                 )
         if colmap:
             for name, folder in folders.items():

@@ -26,20 +26,22 @@ from giftcli.io.images import read_image
 from giftcli.model.weights import load_xfeat_state, read_manifest, weights_dir
 
 PAIR = Path(__file__).parent / "data" / "rot90"
-SHIPPED = ("gift", "gift-dw", "gift-r", "gift-xf", "gift-xf-s", "vcnn")
+SHIPPED = ("gift", "gift-dw", "gift-r", "gift-xf", "gift-xf-s", "gift-xf-lite", "vcnn")
 MIN_PRECISION = {
     "gift-dw": 0.92,
     "gift-r": 0.92,
     "gift-xf": 0.92,
     "gift-xf-fast": 0.92,
+    "gift-xf-lite": 0.92,
     "gift": 0.43,
     "vcnn": 0.04,
 }
 """Each model must reach this precision and ten times the measured chance level: a few
 points under what the shipped weights measure (fp32, Intel Xeon Ice Lake: gift-dw 0.966,
-gift-r 0.965, gift-xf 0.967 and gift-xf-fast 0.969 (AMD EPYC Zen 3), gift 0.471, vcnn
-0.062; bf16 within a point of these), so that a ``gift-dw``, ``gift-r``, ``gift-xf`` or
-``gift-xf-fast`` that lost its rotation invariance fails."""
+gift-r 0.965, gift-xf 0.967, gift-xf-fast 0.969 (AMD EPYC Zen 3) and gift-xf-lite 0.959
+(AMD EPYC, family 23), gift 0.471, vcnn 0.062; bf16 within a point of these), so that a
+``gift-dw``, ``gift-r``, ``gift-xf``, ``gift-xf-fast`` or ``gift-xf-lite`` that lost its
+rotation invariance fails."""
 
 
 def _precision(
@@ -108,10 +110,10 @@ def test_gift_s_reads_the_gift_dw_weights_upright() -> None:
 def test_gift_xf_matches_a_2x_zoom_that_xfeat_misses() -> None:
     """``gift-xf``'s keypoint patches carry XFeat's features across a 2x zoom (measured
     as above, fp32, AMD EPYC Zen 3: ``gift-xf-s`` 0.537, ``gift-xf-fast`` 0.553,
-    ``gift-xf`` 0.477, ``xfeat`` 0.235; read on whole-image warps alone, the upright
-    reading had 0.092)."""
+    ``gift-xf`` 0.477, ``xfeat`` 0.235, and ``gift-xf-lite`` 0.527 (AMD EPYC, family 23);
+    read on whole-image warps alone, the upright reading had 0.092)."""
     xfeat = zoom_scores("xfeat")[0]
-    for name in ("gift-xf-s", "gift-xf-fast", "gift-xf"):
+    for name in ("gift-xf-s", "gift-xf-fast", "gift-xf-lite", "gift-xf"):
         precision, chance = zoom_scores(name)
         assert precision >= 0.43 and precision >= 10 * chance, f"{name}: {precision:.3f}"
         assert precision > xfeat + 0.15, f"{name}: {precision:.3f} vs xfeat's {xfeat:.3f}"

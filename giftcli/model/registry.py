@@ -36,7 +36,9 @@ class DescriptorSpec:
     the same group on XFeat's pretrained descriptor map, read with its keypoint's group
     element (centre) and on keypoint patches, with group CNNs; ``gift-xf-fast`` that patch
     and centre without the group CNNs, on 4 quarter turns instead of 8 eighth turns, the
-    centre read at two reference sizes (3 and 6 px) on the same warps; ``gift-xf-s`` that
+    centre read at two reference sizes (3 and 6 px) on the same warps; ``gift-xf-lite``
+    ``gift-xf-fast`` on 32 px patches of the same extent, read by a copy of XFeat's network
+    distilled toward the published one's features on the 64 px patches; ``gift-xf-s`` that
     group upright, its patches read by a backbone distilled for upright patches, and
     XFeat's own feature beside them (the shares chosen on the validation splits).
     ``compare`` marks the descriptors ``gift bench`` runs by default.
@@ -100,7 +102,7 @@ _GIFT_XF_FAST = ModelSettings(
 )
 _GIFT_XF_LITE = replace(
     _GIFT_XF_FAST,
-    patch=PatchReading(size=32, extent=8.0, share=0.6, blocks=XFEAT_BLOCKS),
+    patch=PatchReading(size=32, extent=8.0, share=0.2, blocks=XFEAT_BLOCKS),
 )
 _GIFT_XF_S = replace(
     _GIFT_XF,

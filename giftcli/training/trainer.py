@@ -9,7 +9,8 @@ CNN with the descriptor loss for the same total number of steps. ``gift-xf`` has
 stage 1: its backbone is XFeat's pretrained network, frozen, and stage 2 trains its
 group CNNs (with ``tune_blocks``, beside some of its blocks at a lower learning rate).
 A model with a patch backbone of its own (``gift-xf-s``) then has a distillation stage
-that trains it (giftcli/training/distillation.py).
+that trains it (giftcli/training/distillation.py); one without group CNNs
+(``gift-xf-lite``) has that stage alone.
 
 Every run is seeded (sample k of a stage draws from ``rng([seed, stage, k])``), so a
 resumed run continues exactly; checkpoints keep model, optimiser, step and the best
