@@ -12,7 +12,7 @@ what it wrote (docs/usage.md, "Using the Python API")::
     load_descriptor, make_detector: describe an image's keypoints yourself
 
 ``PRESETS`` names the common extraction settings (``PRESETS[DEFAULT_PRESET]``,
-``"gift-xf-fast-dog-4k"``, is ``gift extract``'s default). Importing gift sets its CPU
+``"gift-xf-lite-dog-4k"``, is ``gift extract``'s default). Importing gift sets its CPU
 runtime defaults (:mod:`giftcli.runtime.cpu_defaults`) where the environment does not,
 before torch loads; the names above are imported on first use.
 """

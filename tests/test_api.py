@@ -22,7 +22,7 @@ def test_the_api_exports_what_a_script_uses():
     for name in giftcli.__all__:
         assert hasattr(giftcli, name), name
     assert giftcli.PRESETS[giftcli.DEFAULT_PRESET] == giftcli.ExtractSettings()  # the default
-    assert giftcli.ExtractSettings().descriptor == "gift-xf-fast"
+    assert giftcli.ExtractSettings().descriptor == "gift-xf-lite"
     assert {p.descriptor for p in giftcli.PRESETS.values()} <= set(giftcli.DESCRIPTORS)
 
 

@@ -71,7 +71,7 @@ def cli(debug: bool) -> None:
     """GIFT local features for COLMAP and hloc: extract, match, reconstruct, evaluate.
 
     \b
-    The pipeline, with the default descriptor (gift-xf-fast):
+    The pipeline, with the default descriptor (gift-xf-lite):
       gift extract IMAGES -o features.h5
       gift pairs features.h5 -o pairs.txt
       gift match features.h5 --pairs pairs.txt -o matches.h5

@@ -42,8 +42,9 @@ def _window_sizes(value: str) -> tuple[float, ...]:
     type=click.Choice(sorted(TRAINABLE)),
     default=PAPER_DESCRIPTOR,
     show_default=True,
-    help="the model whose weights to train (the default descriptor, gift-xf-fast, has none "
-    "of its own); gift-dw: gift with group windows at the detected scale and orientation",
+    help="the model whose weights to train (the paper's gift; the default descriptor, "
+    "gift-xf-lite, is trained by distillation alone: see `make train`); gift-dw: gift with "
+    "group windows at the detected scale and orientation",
 )
 @click.option(
     "--image-list",

@@ -3,8 +3,9 @@
 ``gift`` and ``gift-r`` are the GIFT networks, ``gift-dw`` GIFT with its group windows
 placed by each keypoint's detected scale and orientation, ``gift-s`` the same weights
 with the scale window alone (upright), ``gift-xf`` the same group machinery on XFeat's
-pretrained descriptor map, ``gift-xf-fast`` (the default) its patch and group centre
-without the group CNNs on 4 quarter turns, ``gift-xf-s`` its upright counterpart (with a
+pretrained descriptor map, ``gift-xf-fast`` its patch and group centre without the group
+CNNs on 4 quarter turns, ``gift-xf-lite`` (the default) the same with 32 px patches read by
+a network distilled from the 64 px ones, ``gift-xf-s`` gift-xf's upright counterpart (with a
 patch backbone distilled for upright patches and XFeat's own feature), ``vcnn`` the
 paper's vanilla-CNN baseline, ``xfeat`` XFeat's own descriptors (upright, read at the keypoints) and
 ``sift`` OpenCV's SIFT computed at the detector's keypoints (with their DoG scale and

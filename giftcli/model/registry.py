@@ -149,21 +149,21 @@ _SPECS = (
         1.3e9,
         3000,
     ),
+    _learned(
+        "gift-xf-lite",
+        "the default: XFeat distilled for turned 32 px keypoint patches, 4 quarter-turn warps",
+        _GIFT_XF_LITE,
+        0.5e9,
+        3000,
+        compare=True,
+    ),
     DescriptorSpec(
         "gift-xf-fast",
-        "the default: XFeat on turned keypoint patches and 4 quarter-turn warps",
+        "gift-xf-lite's teacher: 64 px patches read by the published XFeat",
         LEARNED,
         0.5e9,
         3000,
         _GIFT_XF_FAST,
-        compare=True,
-    ),
-    _learned(
-        "gift-xf-lite",
-        "gift-xf-fast on 32 px patches, read by a network distilled from its 64 px ones",
-        _GIFT_XF_LITE,
-        0.5e9,
-        3000,
     ),
     _learned(
         "gift-xf-s",
@@ -210,7 +210,7 @@ REGISTRY: dict[str, DescriptorSpec] = {spec.name: spec for spec in _SPECS}
 DESCRIPTORS = tuple(REGISTRY)
 """The descriptor names (``--descriptor``), in table order."""
 
-DEFAULT_DESCRIPTOR = "gift-xf-fast"
+DEFAULT_DESCRIPTOR = "gift-xf-lite"
 """The descriptor of ``gift extract``'s default settings: the winner on real photographs,
 upright and rolled (docs/model.md, "Which descriptor")."""
 
