@@ -36,7 +36,9 @@ from giftcli.io.images import ImageError, list_images, read_image
 from giftcli.runtime.atomic import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
-DESCRIPTORS = "gift-xf-fast,gift-xf,gift-xf-s,gift-dw,gift-s,gift,gift-r,vcnn,xfeat,sift"
+DESCRIPTORS = (
+    "gift-xf-lite,gift-xf-fast,gift-xf,gift-xf-s,gift-dw,gift-s,gift,gift-r,vcnn,xfeat,sift"
+)
 MAX_KEYPOINTS = 1024
 
 

@@ -12,13 +12,14 @@ XFeat's backbone, and its upright counterpart gift-xf-s), XFeat alone (its descr
 keypoints, and its own detect + describe), OpenCV SIFT, and the machine's
 float32 matmul rate. gift-xf, gift-xf-s, gift-xf-fast (gift-xf's patch and group centre on
 4 quarter turns, no group CNNs) and gift-xf-lite (gift-xf-fast on 32 px patches) are also
-profiled stage by stage (the stages of their
-describe step, each timed and its FLOPs counted, their rate set against the matmul rate).
+profiled stage by stage (the stages of their describe step, each timed and its FLOPs
+counted, their rate set against the matmul rate).
 The default's describe is set against SIFT's detect + describe (in bf16 too where the CPU
-has bf16 units). Their time over gift-dw's is timed apart, the describes in turn round by
-round (a single row drifts over a run on a shared machine). The CNN's FLOPs are counted
-from its layer shapes. gift and gift-dw have seeded random weights, the XFeat-based ones the shipped
-weights: speed does not depend on them.
+has bf16 units), and timed in turn with it round by round. Their time over gift-dw's is
+timed apart, the describes in turn round by round (a single row drifts over a run on a
+shared machine). The CNN's FLOPs are counted from its layer shapes. gift and gift-dw have
+seeded random weights, the XFeat-based ones the shipped weights: speed does not depend on
+them.
 Then the folder throughput: whole ``gift extract`` processes (start-up included) over
 ``--folder-images`` 480x360 photos from data/ for the default descriptor, XFeat (at the
 DoG keypoints and at its own) and SIFT.
@@ -356,6 +357,14 @@ def main() -> None:
         for name, model in {"gift-dw": windowed, **on_xfeat}.items()
     }
     ratios = interleaved_ratios(describes, "gift-dw", max(3, args.repeats))
+    against_sift = interleaved_ratios(
+        {
+            "sift": lambda: sift.detectAndCompute(gray, None),
+            DEFAULT_SETTINGS.descriptor: lambda: model_descriptors(default, image, dog),
+        },
+        "sift",
+        max(7, args.repeats),
+    )
     profiles = {
         name: stage_profile(model, image, dog, args.repeats) for name, model in on_xfeat.items()
     }
@@ -404,6 +413,11 @@ def main() -> None:
     for label, (median, _) in rows.items():
         if label.startswith(f"{DEFAULT_SETTINGS.descriptor} describe (the default)"):
             print(f"{label} / SIFT's detect + describe: {median / sift_median:.1f}x (bar: <= 4)")
+    median, low, high = against_sift[DEFAULT_SETTINGS.descriptor]
+    print(
+        f"{DEFAULT_SETTINGS.descriptor} describe (the default), fp32 / SIFT's detect + describe, "
+        f"timed in turn over {max(7, args.repeats)} rounds: {median:.1f}x ({low:.1f}-{high:.1f})"
+    )
     rounds = max(3, args.repeats)
     for name in on_xfeat:
         median, low, high = ratios[name]

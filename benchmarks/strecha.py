@@ -70,7 +70,16 @@ from giftcli.sfm.relative_pose import DEFAULT_THRESHOLD_PX
 CHOICE = ("fountain-P11", "Herz-Jesus-P8", "Herz-Jesus-P25")
 TEST = ("entry-P10", "castle-P19", "castle-P30")
 SEQUENCES = CHOICE + TEST
-DESCRIPTORS = ("sift", "xfeat", "gift-dw", "gift", "gift-xf-fast", "gift-xf", "gift-xf-s")
+DESCRIPTORS = (
+    "sift",
+    "xfeat",
+    "gift-dw",
+    "gift",
+    "gift-xf-lite",
+    "gift-xf-fast",
+    "gift-xf",
+    "gift-xf-s",
+)
 NEIGHBOURS = 2
 
 PAPER_TABLE6 = {
