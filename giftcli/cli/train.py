@@ -6,15 +6,16 @@ from pathlib import Path
 
 import click
 
-from ..model.group_sampling import BLURS
 from ..model.registry import PAPER_DESCRIPTOR, TRAINABLE
 from ..model.xfeat import DESCRIPTOR_BLOCKS
 from ..training.homography_modes import MOTION_MIXES
 from ..training.samples import DOG_SIZES
+from ..training.train_config import ModelChanges
 from ..training.triplet_loss import MINING_RULES
 from .network_options import precision_option
 from .options import device_option, quiet_option
 from .policy import fail, logger, setup_logging, usage_error
+from .train_options import model_change_options
 
 
 def _window_sizes(value: str) -> tuple[float, ...]:
@@ -211,50 +212,7 @@ def _window_sizes(value: str) -> tuple[float, ...]:
     show_default=True,
     help="gift-dw: detector error of the simulated detections, std in octaves and degrees",
 )
-@click.option(
-    "--window",
-    "window_mode",
-    type=click.Choice(["scale", "detector"]),
-    default=None,
-    help="gift-dw: the windows that follow the detections: scale and rotation (detector), "
-    "or scale only, rotations fixed at -90..90 deg (scale) [default: the architecture's, "
-    "detector]",
-)
-@click.option(
-    "--window-reference-size",
-    type=click.FloatRange(min=0.0, min_open=True),
-    default=None,
-    help="gift-dw: keypoint diameter in px whose group window starts at full resolution "
-    "[default: the architecture's, 2.0]",
-)
-@click.option(
-    "--window-scale-step",
-    type=click.FloatRange(min=0.0, max=1.0, min_open=True, max_open=True),
-    default=None,
-    help="gift-dw: scale ratio between the levels of a window (0.7071: half octaves, "
-    "a window spans 2 octaves; 0.5: octaves) [default: the architecture's, 0.7071]",
-)
-@click.option(
-    "--window-depth",
-    type=click.IntRange(min=5),
-    default=None,
-    help="gift-dw: scale levels of the sampled pyramid [default: the architecture's, 11]",
-)
-@click.option(
-    "--window-blur",
-    type=click.Choice(BLURS),
-    default=None,
-    help="gift-dw, gift-xf: anti-aliasing of the pyramid's levels (area: each level as "
-    "sharp as a photo at that scale) [default: the architecture's, cumulative]",
-)
-@click.option(
-    "--centre-share",
-    type=click.FloatRange(min=0.0, max=1.0, max_open=True),
-    default=None,
-    help="gift models: share of the descriptor's similarity given to the backbone's own "
-    "feature at each keypoint's group element, beside the group embedding (0: the "
-    "embedding alone) [default: the architecture's]",
-)
+@model_change_options
 @click.option(
     "--tune-backbone-block",
     "tune_blocks",
@@ -313,12 +271,7 @@ def train(
     seed: int,
     resume: bool,
     window_noise: tuple[float, float],
-    window_mode: str | None,
-    window_reference_size: float | None,
-    window_scale_step: float | None,
-    window_blur: str | None,
-    window_depth: int | None,
-    centre_share: float | None,
+    changes: ModelChanges,
     tune_blocks: tuple[str, ...],
     backbone_lr_scale: float,
     window_sizes: str | None,
@@ -334,7 +287,6 @@ def train(
     from ..training.samples import SampleConfig
     from ..training.train_config import (
         DistillConfig,
-        ModelChanges,
         Stage1Config,
         Stage2Config,
         TrainConfig,
@@ -368,14 +320,7 @@ def train(
             window_sizes=sizes,
         ),
         validation=ValidationConfig(every=val_every),
-        changes=ModelChanges(
-            window_mode=window_mode,
-            window_reference_size=window_reference_size,
-            window_scale_step=window_scale_step,
-            window_blur=window_blur,
-            window_depth=window_depth,
-            centre_share=centre_share,
-        ),
+        changes=changes,
         stage1=Stage1Config(steps=stage1_steps),
         stage2=Stage2Config(
             steps=stage2_steps,
