@@ -91,14 +91,14 @@ def test_command_list_is_the_commands():
 def test_every_default_is_the_presets_default():
     """One source of truth: each command's documented default descriptor (and the
     settings extract and pose-eval share) is :data:`DEFAULT_SETTINGS`; ``gift train``'s
-    model is the library's (:class:`TrainConfig`: the default descriptor has no weights
-    of its own to train)."""
+    model is the library's (:class:`TrainConfig`: the paper's, whose two stages are what
+    ``gift train`` is for; the default descriptor is distilled, ``make train``)."""
     assert PRESETS[DEFAULT_PRESET] == DEFAULT_SETTINGS
     assert documented_default("extract", "--preset") == DEFAULT_PRESET
     for command in ("extract", "pose-eval"):
         assert documented_default(command, "--descriptor") == DEFAULT_SETTINGS.descriptor
     assert documented_default("train", "--model") == TrainConfig().model
-    assert DEFAULT_SETTINGS.descriptor not in TRAINABLE
+    assert DEFAULT_SETTINGS.descriptor in TRAINABLE  # its own weights, from `make train`
     for command in ("extract", "pose-eval"):
         assert documented_default(command, "--detector") == DEFAULT_SETTINGS.detector
         assert documented_default(command, "--max-keypoints") == str(DEFAULT_SETTINGS.max_keypoints)

@@ -147,7 +147,19 @@ class TrainConfig:
         return self.stage1.steps + self.stage2.steps
 
     def model_settings(self) -> ModelSettings:
-        """The architecture of ``model`` with this run's changes and tuned blocks."""
+        """The architecture of ``model`` with this run's changes and tuned blocks.
+
+        Raises:
+            TrainConfigError: settings the model cannot have (the message says which).
+        """
+        try:
+            return self._model_settings()
+        except TrainConfigError:
+            raise
+        except ValueError as e:  # ModelSettings' own checks of the changed settings
+            raise TrainConfigError(str(e)) from e
+
+    def _model_settings(self) -> ModelSettings:
         settings = self.changes.applied(self.model, architecture(self.model))
         if self.stage2.tune_blocks:
             settings = replace(settings, tuned_blocks=tuple(self.stage2.tune_blocks))
