@@ -98,8 +98,8 @@ def _window_sizes(value: str) -> tuple[float, ...]:
     type=click.IntRange(min=0),
     default=0,
     show_default=True,
-    help="gift-xf-s: steps of the stage after stage 2 that distils its patch backbone "
-    "toward XFeat's whole-image features (the shipped one had 3000)",
+    help="gift-xf-s, gift-xf-lite: steps of the stage after stage 2 that distils the patch "
+    "backbone toward XFeat's features (the shipped ones had 3000 and 2400)",
 )
 @click.option(
     "--distill-lr",
