@@ -263,8 +263,10 @@ def main() -> None:
         name: load_model(name)[0]
         for name in ("gift-xf", "gift-xf-s", "gift-xf-fast", "gift-xf-lite")
     }
-    default = load_model(DEFAULT_SETTINGS.descriptor)[0]
+    default_name = DEFAULT_SETTINGS.descriptor
+    default = on_xfeat[default_name] if default_name in on_xfeat else load_model(default_name)[0]
     default_bf16 = copy.deepcopy(default).set_precision(bf16) if cpu_has_native_bf16() else None
+    default_label = f"{default_name} describe (the default)"
     xfeat = XFeatDescriptor(*load_xfeat_net())
     xfeat_detector = XFeatDetector(max_keypoints=NUM_KEYPOINTS)
     cnn = model.extractor
@@ -328,12 +330,12 @@ def main() -> None:
             "gift-xf-s describe (11x5 group), fp32": timed(
                 lambda: model_descriptors(on_xfeat["gift-xf-s"], image, dog), args.repeats
             ),
-            f"{DEFAULT_SETTINGS.descriptor} describe (the default), fp32": timed(
+            f"{default_label}, fp32": timed(
                 lambda: model_descriptors(default, image, dog), args.repeats
             ),
             **(
                 {
-                    f"{DEFAULT_SETTINGS.descriptor} describe (the default), bf16": timed(
+                    f"{default_label}, bf16": timed(
                         lambda: model_descriptors(default_bf16, image, dog), args.repeats
                     )
                 }
@@ -360,7 +362,7 @@ def main() -> None:
     against_sift = interleaved_ratios(
         {
             "sift": lambda: sift.detectAndCompute(gray, None),
-            DEFAULT_SETTINGS.descriptor: lambda: model_descriptors(default, image, dog),
+            default_name: lambda: model_descriptors(default, image, dog),
         },
         "sift",
         max(7, args.repeats),
@@ -411,11 +413,11 @@ def main() -> None:
         "(bars: AMX <= 0.33 and <= 150 ms; AVX-512-BF16 only <= 0.67)"
     )
     for label, (median, _) in rows.items():
-        if label.startswith(f"{DEFAULT_SETTINGS.descriptor} describe (the default)"):
+        if label.startswith(default_label):
             print(f"{label} / SIFT's detect + describe: {median / sift_median:.1f}x (bar: <= 4)")
-    median, low, high = against_sift[DEFAULT_SETTINGS.descriptor]
+    median, low, high = against_sift[default_name]
     print(
-        f"{DEFAULT_SETTINGS.descriptor} describe (the default), fp32 / SIFT's detect + describe, "
+        f"{default_label}, fp32 / SIFT's detect + describe, "
         f"timed in turn over {max(7, args.repeats)} rounds: {median:.1f}x ({low:.1f}-{high:.1f})"
     )
     rounds = max(3, args.repeats)

@@ -3,6 +3,7 @@ command as one :class:`giftcli.training.train_config.ModelChanges`."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable
 
@@ -64,7 +65,7 @@ def model_change_options(command: Callable) -> Callable:
 
     @functools.wraps(command)
     def with_changes(*args, **kwargs):
-        fields = {name: kwargs.pop(name) for name in ModelChanges.__dataclass_fields__}
+        fields = {f.name: kwargs.pop(f.name) for f in dataclasses.fields(ModelChanges)}
         return command(*args, changes=ModelChanges(**fields), **kwargs)
 
     for option in reversed(_OPTIONS):

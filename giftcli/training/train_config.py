@@ -184,9 +184,10 @@ class TrainConfig:
         if self.model not in TRAINABLE:
             raise TrainConfigError(f"unknown model {self.model!r}; choose from {sorted(TRAINABLE)}")
         settings = self.model_settings()
-        if settings.kind == GROUP_KIND and not settings.embeds and not self.distill.steps:
+        no_group_cnns = settings.kind == GROUP_KIND and not settings.embeds
+        if no_group_cnns and not self.distill.steps:
             raise TrainConfigError("a centre share of 1 leaves no group CNNs to train")
-        if stage2_from is not None and settings.kind == GROUP_KIND and not settings.embeds:
+        if no_group_cnns and stage2_from is not None:
             raise TrainConfigError("it has no group CNNs to take from a file")
         if stage1_from is not None and settings.pretrained_backbone:
             raise TrainConfigError("its backbone is pretrained (XFeat): it has no stage 1 to take")
