@@ -38,7 +38,7 @@ from giftcli.model.weights import (
     register_weights,
     sha256_file,
 )
-from giftcli.model.xfeat import XFeatBackbone
+from giftcli.model.xfeat import BasicLayer, XFeatBackbone
 
 DATA = Path(__file__).parent / "data"
 REFERENCE = np.load(DATA / "xfeat_reference.npz")
@@ -312,6 +312,22 @@ def test_centre_cells_equal_the_whole_maps(size: tuple[int, int]) -> None:
     r, c = full.shape[2] // 2 - 1, full.shape[3] // 2 - 1
     assert centre.shape == (3, 64, 2, 2)
     torch.testing.assert_close(centre, full[:, :, r : r + 2, c : c + 2], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("grad", [False, True])
+def test_a_layer_on_one_cell_and_a_valid_layer_are_the_padded_layer(grad: bool) -> None:
+    """A 3 x 3 layer on a 1 x 1 map (its kernel's centre alone) and a layer without
+    padding (the padded output's inner positions) give what the padded convolution gives,
+    BatchNorm folded (inference) or not (training)."""
+    layer = BasicLayer(8, 16)
+    for stat, value in (("running_mean", torch.randn(16)), ("running_var", torch.rand(16) + 0.5)):
+        getattr(layer.layer[1], stat).copy_(value)
+    layer.eval()
+    one, map_ = torch.randn(2, 8, 1, 1), torch.randn(2, 8, 5, 6)
+    with torch.set_grad_enabled(grad):
+        want_one, want_map = layer.layer(one.clone()), layer.layer(map_.clone())
+        torch.testing.assert_close(layer(one), want_one, rtol=0, atol=1e-6)
+        torch.testing.assert_close(layer(map_, valid=True), want_map[:, :, 1:-1, 1:-1])
 
 
 @pytest.mark.parametrize("name", ["gift-xf", "gift-xf-s"])

@@ -49,6 +49,9 @@ class BasicLayer(nn.Module):
 
     For inference (eval mode, no autograd) the BatchNorm is folded into the convolution:
     ``(W x - mean) / std = (W / std) x - mean / std``, one pass less over the map.
+    ``valid`` drops the padding: the output is only the positions whose whole kernel
+    reads the input (a map's centre, where the input is its reach). A 3 x 3 stride-1
+    layer on a 1 x 1 map reads its kernel's centre alone, so it runs as a 1 x 1 one.
     """
 
     def __init__(
@@ -61,13 +64,17 @@ class BasicLayer(nn.Module):
             nn.ReLU(inplace=True),
         )
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.training or torch.is_grad_enabled():
-            return self.layer(x)
+    def forward(self, x: torch.Tensor, valid: bool = False) -> torch.Tensor:
         conv, norm = self.layer[0], self.layer[1]
+        weight, padding = conv.weight, 0 if valid else conv.padding
+        single = x.shape[-2:] == (1, 1) and conv.stride == (1, 1) and weight.shape[-1] == 3
+        if single and not valid:  # the padding's zeros meet every tap but the centre
+            weight, padding = weight[:, :, 1:2, 1:2], 0
+        if self.training or torch.is_grad_enabled():
+            return F.relu(norm(F.conv2d(x, weight, None, conv.stride, padding)))
         rstd = (norm.running_var + norm.eps).rsqrt()
-        weight = conv.weight * rstd[:, None, None, None]
-        out = F.conv2d(x, weight, -norm.running_mean * rstd, conv.stride, conv.padding)
+        weight = weight * rstd[:, None, None, None]
+        out = F.conv2d(x, weight, -norm.running_mean * rstd, conv.stride, padding)
         return out.relu_()
 
 
@@ -141,8 +148,9 @@ class XFeatNet(nn.Module):
 
     def descriptor_map(self, x: torch.Tensor, centre: bool = False) -> torch.Tensor:
         """The raw 64-d map at 1/8 of a normalised (B, 1, H, W) input; with ``centre``,
-        only its 2 x 2 centre cells (H and W multiples of 16), exactly: the fusion block
-        (two 3 x 3 layers) then runs on the cells those depend on alone."""
+        only its 2 x 2 centre cells (H and W multiples of 16), exactly: the fusion block's
+        first 3 x 3 layer then runs on the cells that those depend on alone, its second
+        on the centre alone."""
         x = x.contiguous(memory_format=torch.channels_last)  # as the weights (__init__)
         x2 = self.block2(self.block1(x) + self.skip1(x))
         x3 = self.block3(x2)
@@ -155,9 +163,11 @@ class XFeatNet(nn.Module):
         if not centre:
             return self.block_fusion(fused)
         (top, bottom), (left, right) = (_centre_reach(n) for n in size)
-        out = self.block_fusion(fused[:, :, top:bottom, left:right])
-        r, c = size[0] // 2 - 1 - top, size[1] // 2 - 1 - left
-        return out[:, :, r : r + 2, c : c + 2]
+        first, second, last = self.block_fusion
+        reached = first(fused[:, :, top:bottom, left:right])  # exact where centre reads
+        reached = F.pad(reached, (1, 1, 1, 1))  # zeros: the second layer's own padding
+        r, c = size[0] // 2 - 1 - top, size[1] // 2 - 1 - left  # first centre cell, cropped
+        return last(second(reached[:, :, r : r + 4, c : c + 4], valid=True))
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         x = self.normalize_input(images)
