@@ -207,11 +207,18 @@ def cpu_description() -> str:
     return f"{model} ({present}; native bf16: {cpu_has_native_bf16()})"
 
 
-def folder_throughput(images: int, threads: int) -> dict[str, float]:
-    """Images/s of whole ``gift extract`` processes over ``images`` 480x360 photos."""
+def folder_photos(images: int) -> list[str]:
+    """The first ``images`` training photos (``make data``), checked before any timing."""
+    if not FOLDER_SOURCE.is_file():
+        raise SystemExit(f"{FOLDER_SOURCE}: missing; run `make data` or give --folder-images 0")
     names = [n for n in FOLDER_SOURCE.read_text().split() if n][:images]
     if len(names) < images:
         raise SystemExit(f"{FOLDER_SOURCE}: {len(names)} images listed, {images} needed")
+    return names
+
+
+def folder_throughput(names: list[str], threads: int) -> dict[str, float]:
+    """Images/s of whole ``gift extract`` processes over the photos resized to 480x360."""
     rates = {}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp) / "images"
@@ -249,6 +256,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(args.threads)
     load_before = os.getloadavg()[0]
+    photos = folder_photos(args.folder_images) if args.folder_images else []
 
     image = cv2.resize(read_image(IMAGE), SIZE, interpolation=cv2.INTER_AREA)
     keypoints = DoGDetector(max_keypoints=NUM_KEYPOINTS).detect(image).xy
@@ -372,7 +380,7 @@ def main() -> None:
     }
     rates = matmul_rates(args.repeats)
     matmul = max(rates.values())
-    throughput = folder_throughput(args.folder_images, args.threads) if args.folder_images else {}
+    throughput = folder_throughput(photos, args.threads) if photos else {}
     load_after = os.getloadavg()[0]
 
     print(
