@@ -32,3 +32,20 @@ def test_speed_benchmark_reports_every_stage():
     ):
         assert row in result.stdout
     assert "CNN stage: 87.3 GFLOP per image" in result.stdout
+
+
+def test_speed_benchmark_checks_its_folder_photos_before_timing(tmp_path: Path):
+    """Without the training photos' list (``make data``) the folder throughput fails at
+    once, naming the file, instead of after the timings."""
+    copy = tmp_path / "benchmarks" / "speed.py"
+    copy.parent.mkdir()
+    copy.write_text(SCRIPT.read_text())
+    result = subprocess.run(
+        [sys.executable, str(copy), "--folder-images", "4"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode != 0
+    assert f"{tmp_path / 'data' / 'train_images.txt'}: missing" in result.stderr
+    assert "gift speed" not in result.stdout
