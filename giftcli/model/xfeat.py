@@ -166,7 +166,9 @@ class XFeatNet(nn.Module):
         first, second, last = self.block_fusion
         reached = first(fused[:, :, top:bottom, left:right])  # exact where centre reads
         reached = F.pad(reached, (1, 1, 1, 1))  # zeros: the second layer's own padding
-        r, c = size[0] // 2 - 1 - top, size[1] // 2 - 1 - left  # first centre cell, cropped
+        # the centre's first cell in the crop; in the padded crop, the cell before it,
+        # where the second layer's 4 x 4 reach around the centre starts
+        r, c = size[0] // 2 - 1 - top, size[1] // 2 - 1 - left
         return last(second(reached[:, :, r : r + 4, c : c + 4], valid=True))
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
