@@ -359,21 +359,17 @@ def main() -> None:
         }
     sift = cv2.SIFT_create(nfeatures=NUM_KEYPOINTS)
     gray = to_gray(image)
-    rows["OpenCV SIFT detect+describe"] = timed(
-        lambda: sift.detectAndCompute(gray, None), args.repeats
-    )
+    sift_describe = functools.partial(sift.detectAndCompute, gray, None)
+    rows["OpenCV SIFT detect+describe"] = timed(sift_describe, args.repeats)
     describes = {
         name: functools.partial(model_descriptors, model, image, dog)
         for name, model in {"gift-dw": windowed, **on_xfeat}.items()
     }
     ratios = interleaved_ratios(describes, "gift-dw", max(3, args.repeats))
+    sift_rounds = max(7, args.repeats)
+    default_describe = functools.partial(model_descriptors, default, image, dog)
     against_sift = interleaved_ratios(
-        {
-            "sift": lambda: sift.detectAndCompute(gray, None),
-            default_name: lambda: model_descriptors(default, image, dog),
-        },
-        "sift",
-        max(7, args.repeats),
+        {"sift": sift_describe, default_name: default_describe}, "sift", sift_rounds
     )
     profiles = {
         name: stage_profile(model, image, dog, args.repeats) for name, model in on_xfeat.items()
@@ -426,7 +422,7 @@ def main() -> None:
     median, low, high = against_sift[default_name]
     print(
         f"{default_label}, fp32 / SIFT's detect + describe, "
-        f"timed in turn over {max(7, args.repeats)} rounds: {median:.1f}x ({low:.1f}-{high:.1f})"
+        f"timed in turn over {sift_rounds} rounds: {median:.1f}x ({low:.1f}-{high:.1f})"
     )
     rounds = max(3, args.repeats)
     for name in on_xfeat:
