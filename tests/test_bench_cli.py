@@ -14,6 +14,7 @@ from conftest import make_texture, write_image
 
 from giftcli.cli import cli
 from giftcli.data.homography_pairs import format_homography, load_pairs
+from giftcli.evaluation.sweeps import SweepResult
 
 
 def run(*args: str):
@@ -163,3 +164,18 @@ def test_sweep_writes_csv_and_plot(image_dir: Path, tmp_path: Path) -> None:
         assert (out / f"sweep_{kind}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     result = run("bench", "sweep", image_dir, "--output-dir", out, "--scales", "0,1")
     assert result.exit_code == 2 and "must be positive" in result.output
+
+
+def test_a_sweep_plot_tells_eleven_descriptors_apart() -> None:
+    """Every line has its own colour and marker (the default cycle has ten colours), and
+    the legend sits beside the axes, where it hides no line."""
+    names = [f"d{i}" for i in range(11)]
+    result = SweepResult("rotation", (0.0, 90.0), (5.0,), names, {n: [[], []] for n in names})
+    fig = result.figure()
+    ax = fig.axes[0]
+    styles = {(line.get_color(), line.get_marker()) for line in ax.get_lines()}
+    assert len(ax.get_lines()) == 11 and len(styles) == 11
+    renderer = fig.canvas.get_renderer()
+    legend = ax.get_legend().get_window_extent(renderer)
+    assert legend.x0 >= ax.get_window_extent(renderer).x1
+    assert result.plot_png()[:8] == b"\x89PNG\r\n\x1a\n"

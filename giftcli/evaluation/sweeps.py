@@ -27,6 +27,10 @@ SWEEPS = {
 }
 """Default values of each sweep: degrees, zoom factors."""
 _AXIS_LABEL = {"rotation": "rotation (deg)", "scale": "scale factor"}
+_COLOURS = tuple(f"C{i}" for i in range(10))
+"""matplotlib's ten default colours."""
+_MARKERS = ("o", "s", "^", "D", "v", "P", "X")
+"""Seven markers: with ten colours (coprime counts), 70 lines before a pair repeats."""
 
 
 @dataclass
@@ -74,31 +78,38 @@ class SweepResult:
             lines.append(f"| {v:g} | {pairs} | " + " | ".join(cells) + " |")
         return "\n".join(lines) + "\n"
 
-    def plot_png(self, threshold: float = 5) -> bytes:
-        """PNG bytes of PCK@``threshold`` (%) against the swept value, one line per descriptor."""
+    def figure(self, threshold: float = 5):
+        """A matplotlib Figure of PCK@``threshold`` (%) against the swept value: one line
+        per descriptor, each its own pair of colour and marker (:data:`_COLOURS` x
+        :data:`_MARKERS`), the legend beside the axes so that it hides no line."""
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
 
         key = f"pck@{threshold:g}"
-        fig = Figure(figsize=(5, 3.6), dpi=120)
+        fig = Figure(figsize=(6.2, 3.6), dpi=120)
         FigureCanvasAgg(fig)
         ax = fig.add_subplot()
-        for name in self.descriptors:
+        for i, name in enumerate(self.descriptors):
             ys = [mean_pck(s, self.thresholds)[key] for s in self.scores[name]]
             ax.plot(
                 self.values,
                 [np.nan if y is None else 100 * y for y in ys],
-                marker="o",
+                color=_COLOURS[i % len(_COLOURS)],
+                marker=_MARKERS[i % len(_MARKERS)],
                 label=name,
             )
         ax.set_xlabel(_AXIS_LABEL[self.kind])
         ax.set_ylabel(f"PCK@{threshold:g} (%)")
         ax.set_ylim(0, 100)
         ax.grid(alpha=0.3)
-        ax.legend()
+        ax.legend(loc="center left", bbox_to_anchor=(1.02, 0.5), fontsize="small")
         fig.tight_layout()
+        return fig
+
+    def plot_png(self, threshold: float = 5) -> bytes:
+        """PNG bytes of :meth:`figure`."""
         buffer = io.BytesIO()
-        fig.savefig(buffer, format="png")
+        self.figure(threshold).savefig(buffer, format="png", bbox_inches="tight")
         return buffer.getvalue()
 
 
