@@ -12,6 +12,7 @@ import csv
 import io
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -20,6 +21,9 @@ from ..runtime.atomic import atomic_write_bytes, atomic_write_text
 from ..runtime.progress import progress_bar
 from ..types import Descriptor, Detector
 from .pck import THRESHOLDS, PairScore, detect_and_describe, mean_pck, score_pair
+
+if TYPE_CHECKING:  # matplotlib loads only when a plot is drawn
+    from matplotlib.figure import Figure
 
 SWEEPS = {
     "rotation": (0, 30, 60, 90, 120, 150, 180),
@@ -78,7 +82,7 @@ class SweepResult:
             lines.append(f"| {v:g} | {pairs} | " + " | ".join(cells) + " |")
         return "\n".join(lines) + "\n"
 
-    def figure(self, threshold: float = 5):
+    def figure(self, threshold: float = 5) -> Figure:
         """A matplotlib Figure of PCK@``threshold`` (%) against the swept value: one line
         per descriptor, each its own pair of colour and marker (:data:`_COLOURS` x
         :data:`_MARKERS`), the legend beside the axes so that it hides no line."""
