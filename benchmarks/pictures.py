@@ -69,15 +69,18 @@ def pair_pictures(opencv_data: Path, out: Path, work: Path) -> None:
             gift("viz", "matches", images, features, matches, PAIR[0], second, "-o", picture)
 
 
-def sweeps(out: Path) -> None:
+def sweeps(out: Path, work: Path) -> None:
+    """The sweeps' plots into ``out`` (their CSV files stay in ``work``)."""
     data = ROOT / "data" / "wallpapers"
     if not data.is_dir():
         sys.exit(f"pictures: {data}: not a directory; run `make data` first")
     shipped = [a for name in REGISTRY for a in ("--descriptor", name)]
     gift(
         "bench", "sweep", data, "--image-list", ROOT / "benchmarks" / "validation_images.txt",
-        "--num-images", 4, *shipped, "--precision", "fp32", "--output-dir", out, "-q",
+        "--num-images", 4, *shipped, "--precision", "fp32", "--output-dir", work, "-q",
     )  # fmt: skip
+    for plot in sorted(work.glob("sweep_*.png")):
+        shutil.copy(plot, out / plot.name)
 
 
 def main() -> None:
@@ -97,8 +100,8 @@ def main() -> None:
     args.output_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as work:
         pair_pictures(args.opencv_data, args.output_dir, Path(work))
-    if not args.no_sweeps:
-        sweeps(args.output_dir)
+        if not args.no_sweeps:
+            sweeps(args.output_dir, Path(work))
 
 
 if __name__ == "__main__":
