@@ -25,6 +25,7 @@ from giftcli.features.descriptors import load_descriptor
 from giftcli.features.detectors import make_detector
 from giftcli.io.images import read_image
 from giftcli.model.descriptor_models import build_model
+from giftcli.model.networks import normalize_image
 from giftcli.model.registry import architecture
 from giftcli.model.weights import (
     BACKBONE_PREFIX,
@@ -328,6 +329,51 @@ def test_a_layer_on_one_cell_and_a_valid_layer_are_the_padded_layer(grad: bool) 
         want_one, want_map = layer.layer(one.clone()), layer.layer(map_.clone())
         torch.testing.assert_close(layer(one), want_one, rtol=0, atol=1e-6)
         torch.testing.assert_close(layer(map_, valid=True), want_map[:, :, 1:-1, 1:-1])
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_folded_weights_follow_the_weights_and_statistics(bf16: bool) -> None:
+    """The kept folded weights (inference) give the unfolded layer's output after an
+    optimiser step, a state-dict load and a statistics change, in float32 and bfloat16."""
+    torch.manual_seed(0)
+    layer = BasicLayer(8, 16)
+    layer.layer[1].running_var.copy_(torch.rand(16) + 0.5)
+    layer.eval()
+    x = torch.randn(2, 8, 6, 7)
+
+    def check() -> None:
+        with torch.no_grad():
+            want = layer.layer(x.clone())
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                error = (layer(x).float() - want).norm() / want.norm()
+        assert error < (0.01 if bf16 else 1e-6), error  # stale weights are far off
+
+    check()
+    optimiser = torch.optim.SGD(layer.parameters(), lr=0.5)
+    layer.train()
+    layer(torch.randn(2, 8, 6, 7)).square().sum().backward()
+    optimiser.step()
+    layer.eval()
+    check()
+    layer.load_state_dict(BasicLayer(8, 16).state_dict())
+    check()
+    layer.layer[1].running_mean.add_(1.0)
+    check()
+
+
+def test_warps_read_as_uint8_equal_their_normalised_images() -> None:
+    """The group warps' uint8 path gives the map of their normalize_image output."""
+    backbone = XFeatBackbone()
+    backbone.net.load_state_dict(load_xfeat_state()[0])
+    images = torch.from_numpy(np.random.default_rng(3).integers(0, 256, (2, 70, 100, 3), np.uint8))
+    with torch.no_grad():
+        for dtype in (torch.float32, torch.bfloat16):
+            torch.testing.assert_close(
+                backbone.read_images(images, dtype),
+                backbone(normalize_image(images, dtype)),
+                rtol=0,
+                atol=1e-5,
+            )
 
 
 @pytest.mark.parametrize("name", ["gift-xf", "gift-xf-s"])

@@ -13,7 +13,7 @@ from .group_features import compute_group_features, sample_feature_map
 from .group_windows import select_windows, usable_depth, window_starts
 from .keypoint_patches import patch_features
 from .model_settings import GROUP_KIND, ModelSettings
-from .networks import BilinearGroupEmbedder, VanillaCNN, l2_normalize, normalize_image
+from .networks import BilinearGroupEmbedder, VanillaCNN, l2_normalize
 from .xfeat import XFEAT, XFeatBackbone, image_descriptors
 
 KEYPOINT_CHUNK = 4096
@@ -292,8 +292,7 @@ def cnn_descriptors(
 ) -> torch.Tensor:
     """(N, C) L2-normalised descriptors read off one CNN pass at the keypoints (with grad)."""
     device = next(cnn.parameters()).device
-    batch = torch.from_numpy(np.ascontiguousarray(image[None])).to(device)
-    fmap = cnn(normalize_image(batch, dtype))
+    fmap = cnn.read_images(torch.from_numpy(np.ascontiguousarray(image[None])).to(device), dtype)
     pts = torch.as_tensor(np.asarray(keypoints), dtype=torch.float32, device=device)
     return l2_normalize(sample_feature_map(fmap, pts[None], cnn.stride)[0])
 

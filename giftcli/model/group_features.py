@@ -18,7 +18,7 @@ import torch.nn.functional as F
 
 from ..runtime.thread_jobs import map_jobs
 from .group_sampling import GroupGrid, GroupWarps, warp_group
-from .networks import VanillaCNN, normalize_image
+from .networks import VanillaCNN
 
 
 def sample_feature_map(fmap: torch.Tensor, points: torch.Tensor, stride: int) -> torch.Tensor:
@@ -33,8 +33,7 @@ def sample_feature_map(fmap: torch.Tensor, points: torch.Tensor, stride: int) ->
 def _run_cnn(
     cnn: VanillaCNN, images: list[np.ndarray], device: torch.device, dtype: torch.dtype
 ) -> torch.Tensor:
-    batch = torch.from_numpy(np.stack(images)).to(device)
-    return cnn(normalize_image(batch, dtype))
+    return cnn.read_images(torch.from_numpy(np.stack(images)).to(device), dtype)
 
 
 def group_features_from_warps(
@@ -74,7 +73,9 @@ def group_features_from_warps(
     for members, feats in zip(batches, map_jobs(run, batches, device), strict=True):
         for k, f in zip(members, feats, strict=True):
             per_element[k] = f
-    feats = torch.stack(per_element, dim=2)  # (N, C, G), scale-major
+    # each element's (N, C) is a transposed view of a contiguous (C, N): stacked as such
+    # (G, C, N), a copy of whole rows, then viewed as (N, C, G)
+    feats = torch.stack([f.t() for f in per_element]).permute(2, 1, 0)  # scale-major G
     return feats.reshape(n, channels, grid.num_scales, grid.num_rotations)
 
 

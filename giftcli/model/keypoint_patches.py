@@ -154,9 +154,7 @@ def patch_features(
         part = slice(start, start + size)
         turns = None if angles_deg is None else angles_deg[part]
         patches = cut_patches(pyramid, xy[part], diameters[part], turns, reading)
-        batch = torch.from_numpy(patches).to(device)[:, None]
-        normalized = ((batch * 255.0 - 127.0) / 128.0).to(dtype)  # normalize_image's
-        cells = backbone(normalized, centre=True)
+        cells = backbone.read_gray(torch.from_numpy(patches).to(device)[:, None], dtype, True)
         return l2_normalize(cells.mean((2, 3)))
 
     with torch.set_grad_enabled(grad):  # batches side by side in threads, without grad

@@ -132,6 +132,10 @@ class VanillaCNN(nn.Module):
         self.out_channels = in_ch
         self.stride = 2 ** len(pool_after)
 
+    def read_images(self, images: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """The map of (B, H, W, 3) uint8 RGB images, computed in ``dtype``."""
+        return self(normalize_image(images, dtype))
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h, w = x.shape[-2:]
         if (h // self.stride) * (w // self.stride) < 2:

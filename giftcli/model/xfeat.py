@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .networks import l2_normalize
+from .networks import l2_normalize, relu_
 
 XFEAT = "xfeat"
 """XFeat's name in gift: its weights' manifest entry, the backbone, detector and
@@ -48,7 +48,9 @@ class BasicLayer(nn.Module):
     """Conv (no bias) -> BatchNorm (no affine, running statistics) -> ReLU.
 
     For inference (eval mode, no autograd) the BatchNorm is folded into the convolution:
-    ``(W x - mean) / std = (W / std) x - mean / std``, one pass less over the map.
+    ``(W x - mean) / std = (W / std) x - mean / std``, one pass less over the map; the
+    folded weights are kept, in the dtype the convolution runs in, until the weights or
+    statistics change.
     ``valid`` drops the padding: the output is only the positions whose whole kernel
     reads the input (a map's centre, where the input is its reach). A 3 x 3 stride-1
     layer on a 1 x 1 map reads its kernel's centre alone, so it runs as a 1 x 1 one.
@@ -63,19 +65,33 @@ class BasicLayer(nn.Module):
             nn.BatchNorm2d(cout, affine=False),
             nn.ReLU(inplace=True),
         )
+        self._folded: tuple[tuple, torch.Tensor, torch.Tensor] | None = None
+
+    def folded(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """The convolution's weight and bias with the BatchNorm folded in, in ``dtype``."""
+        conv, norm = self.layer[0], self.layer[1]
+        tensors = (conv.weight, norm.running_mean, norm.running_var)
+        key = (dtype, *((t.data_ptr(), t._version) for t in tensors))
+        if self._folded is None or self._folded[0] != key:
+            with torch.no_grad():
+                rstd = (norm.running_var + norm.eps).rsqrt()
+                weight = (conv.weight * rstd[:, None, None, None]).to(dtype)
+                self._folded = (key, weight, (-norm.running_mean * rstd).to(dtype))
+        return self._folded[1], self._folded[2]
 
     def forward(self, x: torch.Tensor, valid: bool = False) -> torch.Tensor:
         conv, norm = self.layer[0], self.layer[1]
-        weight, padding = conv.weight, 0 if valid else conv.padding
-        single = x.shape[-2:] == (1, 1) and conv.stride == (1, 1) and weight.shape[-1] == 3
-        if single and not valid:  # the padding's zeros meet every tap but the centre
-            weight, padding = weight[:, :, 1:2, 1:2], 0
+        padding = 0 if valid else conv.padding
+        single = x.shape[-2:] == (1, 1) and conv.stride == (1, 1) and conv.kernel_size == (3, 3)
+        centre = single and not valid  # the padding's zeros meet every tap but the centre
         if self.training or torch.is_grad_enabled():
-            return F.relu(norm(F.conv2d(x, weight, None, conv.stride, padding)))
-        rstd = (norm.running_var + norm.eps).rsqrt()
-        weight = weight * rstd[:, None, None, None]
-        out = F.conv2d(x, weight, -norm.running_mean * rstd, conv.stride, padding)
-        return out.relu_()
+            weight = conv.weight[:, :, 1:2, 1:2] if centre else conv.weight
+            return F.relu(norm(F.conv2d(x, weight, None, conv.stride, 0 if centre else padding)))
+        autocast = torch.is_autocast_enabled(x.device.type)
+        weight, bias = self.folded(torch.get_autocast_dtype(x.device.type) if autocast else x.dtype)
+        if centre:
+            weight, padding = weight[:, :, 1:2, 1:2], 0
+        return relu_(F.conv2d(x, weight, bias, conv.stride, padding))
 
 
 def _mlp_block(cin: int, cout: int) -> list[nn.Module]:
@@ -272,15 +288,18 @@ def image_descriptors(net: XFeatNet, image: np.ndarray, xy: np.ndarray) -> torch
 class XFeatBackbone(nn.Module):
     """XFeat's descriptor map in GIFT's vanilla-CNN slot (frozen, pretrained).
 
-    Takes :func:`giftcli.model.networks.normalize_image` output (``(x - 127) / 128``),
-    maps it back to XFeat's [0, 1] input exactly, normalises it as XFeat does, pads the
-    bottom and right with zeros (the image's mean) to multiples of 32 px, and returns the
-    L2-normalised 64-d map at 1/8 in float32. Its precision is its input's: a bfloat16
-    input runs the convolutions in bfloat16 (autocast: the float32 weights cast per call),
-    the input normalisation and the output's L2 normalisation in float32.
+    Reads XFeat's grey input (the channel mean in [0, 1]): from uint8 warps
+    (:meth:`read_images`), from grey patches (:meth:`read_gray`) or from
+    :func:`giftcli.model.networks.normalize_image` output (``forward``, mapped back to
+    [0, 1] exactly); normalises it as XFeat does, pads the bottom and right with zeros
+    (the image's mean) to multiples of 32 px, and returns the L2-normalised 64-d map at
+    1/8 in float32. The precision is ``dtype``: bfloat16 runs the convolutions in
+    bfloat16 (autocast), the input normalisation and the output's L2 normalisation in
+    float32.
 
     Shape:
-        - Input: (B, 3, H, W) normalised images, float32 or bfloat16.
+        - Input: (B, 3, H, W) normalised images, float32 or bfloat16 (their dtype is the
+          precision).
         - Output: (B, 64, ceil32(H) / 8, ceil32(W) / 8) float32.
     """
 
@@ -300,13 +319,28 @@ class XFeatBackbone(nn.Module):
 
     def forward(self, x: torch.Tensor, centre: bool = False) -> torch.Tensor:
         """The map; with ``centre``, its 2 x 2 centre cells only (``descriptor_map``)."""
+        grey = ((x.float() * 128.0 + 127.0) / 255.0).mean(dim=1, keepdim=True)
+        return self.read_gray(grey, x.dtype, centre)
+
+    def read_images(self, images: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """The map of (B, H, W, 3) uint8 RGB images (the group warps), computed in ``dtype``:
+        the same as ``forward`` on their :func:`~giftcli.model.networks.normalize_image`,
+        without its passes over the three channels."""
+        return self.read_gray((images.float() / 255.0).mean(dim=3)[:, None], dtype)
+
+    def read_gray(
+        self, grey: torch.Tensor, dtype: torch.dtype, centre: bool = False
+    ) -> torch.Tensor:
+        """The map of (B, 1, H, W) float32 grey images in [0, 1], computed in ``dtype``;
+        with ``centre``, its 2 x 2 centre cells only (``descriptor_map``)."""
         net = self.net
-        normalized = net.normalize_input((x.float() * 128.0 + 127.0) / 255.0)
+        with torch.no_grad():
+            normalized = net.norm(grey)
         h, w = normalized.shape[-2:]
         pad_h, pad_w = -h % INPUT_MULTIPLE, -w % INPUT_MULTIPLE
         if pad_h or pad_w:  # zeros: the image's mean, as the convolutions' own padding
             normalized = F.pad(normalized, (0, pad_w, 0, pad_h))
-        bf16 = x.dtype == torch.bfloat16
-        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=bf16):
+        bf16 = dtype == torch.bfloat16
+        with torch.autocast(grey.device.type, dtype=torch.bfloat16, enabled=bf16):
             fmap = net.descriptor_map(normalized, centre)
         return l2_normalize(fmap.float())
