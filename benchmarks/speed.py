@@ -14,8 +14,8 @@ float32 matmul rate. gift-xf, gift-xf-s, gift-xf-fast (gift-xf's patch and group
 4 quarter turns, no group CNNs) and gift-xf-lite (gift-xf-fast on 32 px patches) are also
 profiled stage by stage (the stages of their describe step, each timed and its FLOPs
 counted, their rate set against the matmul rate).
-The default's describe is set against SIFT's detect + describe (in bf16 too where the CPU
-has bf16 units), and timed in turn with it round by round. Their time over gift-dw's is
+The default's describe is set against SIFT's detect + describe, and timed in turn with it
+round by round (in bf16 too where the CPU has bf16 units). Their time over gift-dw's is
 timed apart, the describes in turn round by round (a single row drifts over a run on a
 shared machine). The CNN's FLOPs are counted from its layer shapes. gift and gift-dw have
 seeded random weights, the XFeat-based ones the shipped weights: speed does not depend on
@@ -367,10 +367,13 @@ def main() -> None:
     }
     ratios = interleaved_ratios(describes, "gift-dw", max(3, args.repeats))
     sift_rounds = max(7, args.repeats)
-    default_describe = functools.partial(model_descriptors, default, image, dog)
-    against_sift = interleaved_ratios(
-        {"sift": sift_describe, default_name: default_describe}, "sift", sift_rounds
-    )
+    in_turn = {
+        "sift": sift_describe,
+        "fp32": functools.partial(model_descriptors, default, image, dog),
+    }
+    if default_bf16 is not None:
+        in_turn["bf16"] = functools.partial(model_descriptors, default_bf16, image, dog)
+    against_sift = interleaved_ratios(in_turn, "sift", sift_rounds)
     profiles = {
         name: stage_profile(model, image, dog, args.repeats) for name, model in on_xfeat.items()
     }
@@ -419,11 +422,12 @@ def main() -> None:
     for label, (median, _) in rows.items():
         if label.startswith(default_label):
             print(f"{label} / SIFT's detect + describe: {median / sift_median:.1f}x (bar: <= 4)")
-    median, low, high = against_sift[default_name]
-    print(
-        f"{default_label}, fp32 / SIFT's detect + describe, "
-        f"timed in turn over {sift_rounds} rounds: {median:.1f}x ({low:.1f}-{high:.1f})"
-    )
+    for precision in [name for name in in_turn if name != "sift"]:
+        median, low, high = against_sift[precision]
+        print(
+            f"{default_label}, {precision} / SIFT's detect + describe, "
+            f"timed in turn over {sift_rounds} rounds: {median:.1f}x ({low:.1f}-{high:.1f})"
+        )
     rounds = max(3, args.repeats)
     for name in on_xfeat:
         median, low, high = ratios[name]

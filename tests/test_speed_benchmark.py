@@ -28,6 +28,7 @@ def test_speed_benchmark_reports_every_stage():
         "passes in order",
         "bf16 describe:",
         "gift-xf describe / gift-dw's, fp32, timed in turn over 3 rounds: ",
+        "(the default), fp32 / SIFT's detect + describe, timed in turn over 7 rounds: ",
         "CPU: ",
     ):
         assert row in result.stdout
