@@ -4,6 +4,7 @@ they run in order in the calling thread; PyTorch's thread count is left as it wa
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from conftest import describe, torch_threads
 from giftcli.features.detectors import DoGDetector
 from giftcli.model.descriptor_models import build_model
 from giftcli.model.registry import architecture
-from giftcli.runtime.thread_jobs import in_order, job_slots, map_jobs
+from giftcli.runtime.thread_jobs import JobPlan, in_order, job_slots, map_jobs, run_plans
 
 CPU = torch.device("cpu")
 
@@ -35,6 +36,26 @@ def test_results_come_back_in_order_and_the_thread_count_is_restored(two_threads
         assert map_jobs(job, list(range(9)), CPU) == [x * x for x in range(9)]
     assert seen == [1] * 9  # one intra-op thread per job
     assert torch.get_num_threads() == 2
+
+
+def test_plans_run_together_each_finish_its_own_results(two_threads) -> None:
+    """Stages run as one set of jobs: each plan's finish gets its own jobs' results, in
+    order, and an empty plan its empty list."""
+    threads = set()
+
+    def job(tag: str, x: int) -> tuple[str, int]:
+        threads.add(threading.get_ident())
+        time.sleep(0.01)  # long enough for the second thread to take jobs too
+        return tag, x
+
+    squares = JobPlan([lambda x=x: job("a", x * x) for x in range(5)], lambda r: r)
+    cubes = JobPlan([lambda x=x: job("b", x**3) for x in range(4)], lambda r: [v for _, v in r])
+    empty = JobPlan([], lambda r: ("empty", r))
+    with torch.no_grad():
+        got = run_plans([squares, empty, cubes], CPU)
+    assert got == [[("a", x * x) for x in range(5)], ("empty", []), [x**3 for x in range(4)]]
+    assert len(threads) == 2  # side by side
+    assert cubes.run(CPU) == [x**3 for x in range(4)]
 
 
 def test_with_autograd_on_the_jobs_run_in_order_in_the_calling_thread(two_threads) -> None:

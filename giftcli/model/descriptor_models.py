@@ -8,10 +8,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..runtime.thread_jobs import job_slots, map_jobs
-from .group_features import compute_group_features, sample_feature_map
+from ..runtime.thread_jobs import JobPlan, job_slots, map_jobs, run_plans
+from .group_features import group_features_plan, sample_feature_map
+from .group_sampling import warp_group
 from .group_windows import select_windows, usable_depth, window_starts
-from .keypoint_patches import patch_features
+from .keypoint_patches import patch_plan
 from .model_settings import GROUP_KIND, ModelSettings
 from .networks import BilinearGroupEmbedder, VanillaCNN, l2_normalize
 from .xfeat import XFEAT, XFeatBackbone, image_descriptors
@@ -144,13 +145,17 @@ class GIFTModel(LearnedModel):
         :meth:`forward`; ``batched``: the warps in batches, else one by one)."""
         image_np, xy = as_numpy(image), as_numpy(keypoints)
         sizes_np, angles_np = as_numpy(sizes), as_numpy(angles)
-        with torch.set_grad_enabled(trains(self.extractor)):
-            window = self.window_features(image_np, xy, sizes_np, angles_np, batched)
-        return PartFeatures(
-            self.patch_part(image_np, xy, sizes_np, angles_np),
-            self.image_part(image_np, xy),
-            window.to(self.compute_dtype),
-        )
+        device = next(self.parameters()).device
+        windows = self.window_plan(image_np, xy, sizes_np, angles_np, batched)
+        patches = self.patch_plan(image_np, xy, sizes_np, angles_np)
+        if self.patch_trains:
+            with torch.no_grad():
+                window = windows.run(device)
+            patch = patches.run(device)
+        else:  # one run: the stages' jobs overlap
+            with torch.no_grad():
+                patch, window = run_plans([patches, windows], device)
+        return PartFeatures(patch, self.image_part(image_np, xy), window.to(self.compute_dtype))
 
     def window_features(
         self,
@@ -162,7 +167,21 @@ class GIFTModel(LearnedModel):
     ) -> torch.Tensor:
         """(N, C, S, R) float32 group features of each keypoint's window; with
         ``centre_references``, (N, C, K, R): row k the first scale of the window placed
-        with the k-th reference size."""
+        with the k-th reference size. Without grad (the warps' backbone is frozen here)."""
+        with torch.no_grad():
+            plan = self.window_plan(image, keypoints, sizes, angles, batched)
+            return plan.run(next(self.parameters()).device)
+
+    def window_plan(
+        self,
+        image: np.ndarray,
+        keypoints: np.ndarray,
+        sizes: np.ndarray | None,
+        angles: np.ndarray | None,
+        batched: bool = True,
+    ) -> JobPlan[torch.Tensor]:
+        """:meth:`window_features` as a :class:`~giftcli.runtime.thread_jobs.JobPlan` (the
+        warps made now, the backbone's batches its jobs)."""
         device = next(self.parameters()).device
         window = self.settings.window
         grid = window.sample_grid(self.grid)
@@ -170,23 +189,28 @@ class GIFTModel(LearnedModel):
             height, width = image.shape[:2]
             depth = usable_depth(width, height, grid, self.extractor.stride)
             grid = replace(grid, num_scales=max(depth, window.span(self.grid)))
-        dtype = self.compute_dtype
-        gfeats = compute_group_features(
-            self.extractor, image, keypoints, grid, device, batched, dtype
-        )
-        if window.mode == "fixed":
-            return gfeats
-        windows = []
-        for reference in self.settings.centre_sizes:
-            placed = replace(window, reference_size=reference)
-            starts = window_starts(placed, self.grid, grid.num_scales, sizes, angles, len(gfeats))
-            scale_start, rot_start = (torch.from_numpy(x).to(device) for x in starts)
-            windows.append(
-                select_windows(gfeats, scale_start, rot_start, self.grid, window.scale_substeps)
-            )
-        if not self.settings.centre_references:
-            return windows[0]
-        return torch.cat([w[:, :, :1] for w in windows], dim=2)
+        warps = warp_group(image, keypoints, grid)
+        cnn = group_features_plan(self.extractor, warps, device, batched, self.compute_dtype)
+
+        def finish(results: list[torch.Tensor]) -> torch.Tensor:
+            gfeats = cnn.finish(results)
+            if window.mode == "fixed":
+                return gfeats
+            windows = []
+            for reference in self.settings.centre_sizes:
+                placed = replace(window, reference_size=reference)
+                starts = window_starts(
+                    placed, self.grid, grid.num_scales, sizes, angles, len(gfeats)
+                )
+                scale_start, rot_start = (torch.from_numpy(x).to(device) for x in starts)
+                windows.append(
+                    select_windows(gfeats, scale_start, rot_start, self.grid, window.scale_substeps)
+                )
+            if not self.settings.centre_references:
+                return windows[0]
+            return torch.cat([w[:, :, :1] for w in windows], dim=2)
+
+        return JobPlan(cnn.jobs, finish)
 
     def patch_part(
         self,
@@ -201,25 +225,36 @@ class GIFTModel(LearnedModel):
         A keypoint without a measured size gets the window's reference size; patches turn
         with the detected angles iff the rotation window follows them.
         """
+        with torch.set_grad_enabled(self.patch_trains):
+            plan = self.patch_plan(image, keypoints, sizes, angles)
+            return plan.run(next(self.parameters()).device)
+
+    def patch_plan(
+        self,
+        image: np.ndarray,
+        keypoints: np.ndarray,
+        sizes: np.ndarray | None,
+        angles: np.ndarray | None,
+    ) -> JobPlan[torch.Tensor]:
+        """:meth:`patch_part` as a :class:`~giftcli.runtime.thread_jobs.JobPlan`."""
         reading = self.settings.patch
         if reading is None:
-            return torch.zeros(len(keypoints), 0, device=next(self.parameters()).device)
+            device = next(self.parameters()).device
+            return JobPlan([], lambda _: torch.zeros(len(keypoints), 0, device=device))
         window = self.settings.window
         diameters = np.full(len(keypoints), window.reference_size, np.float32)
         if sizes is not None:
             diameters = np.where(sizes > 0, sizes, diameters)
         turned = angles if self.patches_turn else None
         backbone = self.patch_extractor or self.extractor
-        return patch_features(
-            backbone,
-            image,
-            keypoints,
-            diameters,
-            turned,
-            reading,
-            trains(backbone),
-            self.compute_dtype,
+        return patch_plan(
+            backbone, image, keypoints, diameters, turned, reading, self.compute_dtype
         )
+
+    @property
+    def patch_trains(self) -> bool:
+        """Whether a patch reading now builds a graph for its backbone's weights."""
+        return self.settings.patch is not None and trains(self.patch_extractor or self.extractor)
 
     @property
     def patches_turn(self) -> bool:

@@ -10,13 +10,14 @@ coordinate ``2 (x_f + 0.5) / W_f - 1`` is that same position).
 
 from __future__ import annotations
 
+import functools
 from collections import defaultdict
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..runtime.thread_jobs import map_jobs
+from ..runtime.thread_jobs import JobPlan
 from .group_sampling import GroupGrid, GroupWarps, warp_group
 from .networks import VanillaCNN
 
@@ -54,29 +55,44 @@ def group_features_from_warps(
     Returns:
         (N, C, S, R) float32 tensor on ``device``: scale on axis 2, rotation on axis 3.
     """
+    return group_features_plan(cnn, warps, device, batched, dtype).run(device)
+
+
+def group_features_plan(
+    cnn: VanillaCNN,
+    warps: GroupWarps,
+    device: torch.device,
+    batched: bool = True,
+    dtype: torch.dtype = torch.float32,
+) -> JobPlan[torch.Tensor]:
+    """:func:`group_features_from_warps` as a :class:`~giftcli.runtime.thread_jobs.JobPlan`:
+    one job per batch of warps, largest first."""
     grid = warps.grid
     n = len(warps.points[0])
     channels = cnn.out_channels
-    if n == 0:
-        return torch.zeros(0, channels, grid.num_scales, grid.num_rotations, device=device)
     groups: dict[tuple[int, int], list[int]] = defaultdict(list)
     for k, img in enumerate(warps.images):
         groups[img.shape[:2] if batched else (k, k)].append(k)
+    batches = list(groups.values()) if n else []
 
     def run(members: list[int]) -> torch.Tensor:
         fmap = _run_cnn(cnn, [warps.images[k] for k in members], device, dtype)
         pts = torch.from_numpy(np.stack([warps.points[k] for k in members])).float().to(device)
         return sample_feature_map(fmap, pts, cnn.stride)
 
-    per_element: list[torch.Tensor | None] = [None] * grid.size
-    batches = list(groups.values())
-    for members, feats in zip(batches, map_jobs(run, batches, device), strict=True):
-        for k, f in zip(members, feats, strict=True):
-            per_element[k] = f
-    # each element's (N, C) is a transposed view of a contiguous (C, N): stacked as such
-    # (G, C, N), a copy of whole rows, then viewed as (N, C, G)
-    feats = torch.stack([f.t() for f in per_element]).permute(2, 1, 0)  # scale-major G
-    return feats.reshape(n, channels, grid.num_scales, grid.num_rotations)
+    def finish(results: list[torch.Tensor]) -> torch.Tensor:
+        if n == 0:
+            return torch.zeros(0, channels, grid.num_scales, grid.num_rotations, device=device)
+        per_element: list[torch.Tensor | None] = [None] * grid.size
+        for members, feats in zip(batches, results, strict=True):
+            for k, f in zip(members, feats, strict=True):
+                per_element[k] = f
+        # each element's (N, C) is a transposed view of a contiguous (C, N): stacked as
+        # such (G, C, N), a copy of whole rows, then viewed as (N, C, G)
+        feats = torch.stack([f.t() for f in per_element]).permute(2, 1, 0)  # scale-major G
+        return feats.reshape(n, channels, grid.num_scales, grid.num_rotations)
+
+    return JobPlan([functools.partial(run, members) for members in batches], finish)
 
 
 @torch.no_grad()

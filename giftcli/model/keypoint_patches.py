@@ -11,6 +11,7 @@ patches) runs on the patches and its feature at each patch's centre is the keypo
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -19,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..runtime.thread_jobs import job_slots, map_jobs
+from ..runtime.thread_jobs import JobPlan, job_slots
 from .networks import l2_normalize
 
 PATCH_MULTIPLE = 32
@@ -147,6 +148,22 @@ def patch_features(
     on the backbone's device, computed in ``dtype``; with ``grad``, differentiable in its
     trainable weights."""
     device = next(backbone.parameters()).device
+    with torch.set_grad_enabled(grad):  # batches side by side in threads, without grad
+        return patch_plan(backbone, image, xy, diameters, angles_deg, reading, dtype).run(device)
+
+
+def patch_plan(
+    backbone: nn.Module,
+    image: np.ndarray,
+    xy: np.ndarray,
+    diameters: np.ndarray,
+    angles_deg: np.ndarray | None,
+    reading: PatchReading,
+    dtype: torch.dtype = torch.float32,
+) -> JobPlan[torch.Tensor]:
+    """:func:`patch_features` as a :class:`~giftcli.runtime.thread_jobs.JobPlan`: one job
+    per batch of patches (cut and read), run in the caller's grad mode."""
+    device = next(backbone.parameters()).device
     size = min(PATCH_BATCH, max(1, -(-len(xy) // job_slots(device))))  # a batch per slot
     pyramid = gray_pyramid(image, reading.size // 4)
 
@@ -157,6 +174,8 @@ def patch_features(
         cells = backbone.read_gray(torch.from_numpy(patches).to(device)[:, None], dtype, True)
         return l2_normalize(cells.mean((2, 3)))
 
-    with torch.set_grad_enabled(grad):  # batches side by side in threads, without grad
-        out = map_jobs(centre_features, range(0, len(xy), size), device)
-    return torch.cat(out) if out else torch.zeros(0, backbone.out_channels, device=device)
+    def finish(out: list[torch.Tensor]) -> torch.Tensor:
+        return torch.cat(out) if out else torch.zeros(0, backbone.out_channels, device=device)
+
+    starts = range(0, len(xy), size)
+    return JobPlan([functools.partial(centre_features, start) for start in starts], finish)

@@ -9,7 +9,9 @@ ops, so plain Python threads do run in parallel.
 
 Results are the same as a sequential run: each job is the same computation, and
 jobs never share outputs. On CUDA (asynchronous already), with one thread or inside
-:func:`in_order`, the jobs run in the calling thread.
+:func:`in_order`, the jobs run in the calling thread. A stage given as a :class:`JobPlan`
+(its jobs and what joins their results) can share one run with other stages
+(:func:`run_plans`), so that one stage's last jobs overlap another's.
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ import contextlib
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from typing import TypeVar
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
 
 import torch
 
@@ -70,3 +73,25 @@ def map_jobs(fn: Callable[[T], R], items: Sequence[T], device: torch.device) -> 
             return list(pool.map(job, items))
     finally:
         torch.set_num_threads(threads)
+
+
+@dataclass
+class JobPlan(Generic[R]):
+    """A stage as independent jobs and the step that joins their results (in job order)."""
+
+    jobs: list[Callable[[], Any]]
+    finish: Callable[[list[Any]], R]
+
+    def run(self, device: torch.device) -> R:
+        """This stage alone: its jobs through :func:`map_jobs`, then ``finish``."""
+        return run_plans([self], device)[0]
+
+
+def run_plans(plans: Sequence[JobPlan], device: torch.device) -> list[Any]:
+    """Every plan's result, their jobs in one :func:`map_jobs` (plan by plan, in order)."""
+    results = map_jobs(lambda job: job(), [job for plan in plans for job in plan.jobs], device)
+    out, start = [], 0
+    for plan in plans:
+        out.append(plan.finish(results[start : start + len(plan.jobs)]))
+        start += len(plan.jobs)
+    return out
