@@ -15,11 +15,13 @@ float32 matmul rate. gift-xf, gift-xf-s, gift-xf-fast (gift-xf's patch and group
 profiled stage by stage (the stages of their describe step, each timed and its FLOPs
 counted, their rate set against the matmul rate).
 The default's describe is set against SIFT's detect + describe, and timed in turn with it
-round by round (in bf16 too where the CPU has bf16 units). Their time over gift-dw's is
-timed apart, the describes in turn round by round (a single row drifts over a run on a
-shared machine). The CNN's FLOPs are counted from its layer shapes. gift and gift-dw have
-seeded random weights, the XFeat-based ones the shipped weights: speed does not depend on
-them.
+round by round (in bf16 too where the CPU has bf16 units) before anything else runs: in
+one process the default's describe is about 30 % slower against SIFT once the other
+models have run (campaign/EXPERIMENTS.md), and a `gift extract` process runs one model.
+Their time over gift-dw's is timed apart, the describes in turn round by round (a single
+row drifts over a run on a shared machine). The CNN's FLOPs are counted from its layer
+shapes. gift and gift-dw have seeded random weights, the XFeat-based ones the shipped
+weights: speed does not depend on them.
 Then the folder throughput: whole ``gift extract`` processes (start-up included) over
 ``--folder-images`` 480x360 photos from data/ for the default descriptor, XFeat (at the
 DoG keypoints and at its own) and SIFT.
@@ -275,6 +277,18 @@ def main() -> None:
     default = on_xfeat[default_name] if default_name in on_xfeat else load_model(default_name)[0]
     default_bf16 = copy.deepcopy(default).set_precision(bf16) if cpu_has_native_bf16() else None
     default_label = f"{default_name} describe (the default)"
+    sift = cv2.SIFT_create(nfeatures=NUM_KEYPOINTS)
+    gray = to_gray(image)
+    sift_describe = functools.partial(sift.detectAndCompute, gray, None)
+    sift_rounds = max(7, args.repeats)
+    in_turn = {
+        "sift": sift_describe,
+        "fp32": functools.partial(model_descriptors, default, image, dog),
+    }
+    if default_bf16 is not None:
+        in_turn["bf16"] = functools.partial(model_descriptors, default_bf16, image, dog)
+    with torch.no_grad():  # first, as in a `gift extract` process: no other model has run
+        against_sift = interleaved_ratios(in_turn, "sift", sift_rounds)
     xfeat = XFeatDescriptor(*load_xfeat_net())
     xfeat_detector = XFeatDetector(max_keypoints=NUM_KEYPOINTS)
     cnn = model.extractor
@@ -357,23 +371,12 @@ def main() -> None:
                 lambda: xfeat.describe(image, xfeat_detector.detect(image)), args.repeats
             ),
         }
-    sift = cv2.SIFT_create(nfeatures=NUM_KEYPOINTS)
-    gray = to_gray(image)
-    sift_describe = functools.partial(sift.detectAndCompute, gray, None)
     rows["OpenCV SIFT detect+describe"] = timed(sift_describe, args.repeats)
     describes = {
         name: functools.partial(model_descriptors, model, image, dog)
         for name, model in {"gift-dw": windowed, **on_xfeat}.items()
     }
     ratios = interleaved_ratios(describes, "gift-dw", max(3, args.repeats))
-    sift_rounds = max(7, args.repeats)
-    in_turn = {
-        "sift": sift_describe,
-        "fp32": functools.partial(model_descriptors, default, image, dog),
-    }
-    if default_bf16 is not None:
-        in_turn["bf16"] = functools.partial(model_descriptors, default_bf16, image, dog)
-    against_sift = interleaved_ratios(in_turn, "sift", sift_rounds)
     profiles = {
         name: stage_profile(model, image, dog, args.repeats) for name, model in on_xfeat.items()
     }
