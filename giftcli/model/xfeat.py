@@ -82,16 +82,19 @@ class BasicLayer(nn.Module):
     def forward(self, x: torch.Tensor, valid: bool = False) -> torch.Tensor:
         conv, norm = self.layer[0], self.layer[1]
         padding = 0 if valid else conv.padding
+        unfolded = self.training or torch.is_grad_enabled()
+        if unfolded:
+            weight, bias = conv.weight, None
+        else:
+            autocast = torch.is_autocast_enabled(x.device.type)
+            weight, bias = self.folded(
+                torch.get_autocast_dtype(x.device.type) if autocast else x.dtype
+            )
         single = x.shape[-2:] == (1, 1) and conv.stride == (1, 1) and conv.kernel_size == (3, 3)
-        centre = single and not valid  # the padding's zeros meet every tap but the centre
-        if self.training or torch.is_grad_enabled():
-            weight = conv.weight[:, :, 1:2, 1:2] if centre else conv.weight
-            return F.relu(norm(F.conv2d(x, weight, None, conv.stride, 0 if centre else padding)))
-        autocast = torch.is_autocast_enabled(x.device.type)
-        weight, bias = self.folded(torch.get_autocast_dtype(x.device.type) if autocast else x.dtype)
-        if centre:
+        if single and not valid:  # the padding's zeros meet every tap but the centre
             weight, padding = weight[:, :, 1:2, 1:2], 0
-        return relu_(F.conv2d(x, weight, bias, conv.stride, padding))
+        out = F.conv2d(x, weight, bias, conv.stride, padding)
+        return F.relu(norm(out)) if unfolded else relu_(out)
 
 
 def _mlp_block(cin: int, cout: int) -> list[nn.Module]:
@@ -158,9 +161,11 @@ class XFeatNet(nn.Module):
         self.to(memory_format=torch.channels_last)
 
     def normalize_input(self, images: torch.Tensor) -> torch.Tensor:
-        """Channels averaged to one, then instance-normalised (no gradient, as trained)."""
+        """Channels averaged to one (a grey input as it is), then instance-normalised (no
+        gradient, as trained)."""
         with torch.no_grad():
-            return self.norm(images.mean(dim=1, keepdim=True))
+            grey = images if images.shape[1] == 1 else images.mean(dim=1, keepdim=True)
+            return self.norm(grey)
 
     def descriptor_map(self, x: torch.Tensor, centre: bool = False) -> torch.Tensor:
         """The raw 64-d map at 1/8 of a normalised (B, 1, H, W) input; with ``centre``,
@@ -334,8 +339,7 @@ class XFeatBackbone(nn.Module):
         """The map of (B, 1, H, W) float32 grey images in [0, 1], computed in ``dtype``;
         with ``centre``, its 2 x 2 centre cells only (``descriptor_map``)."""
         net = self.net
-        with torch.no_grad():
-            normalized = net.norm(grey)
+        normalized = net.normalize_input(grey)
         h, w = normalized.shape[-2:]
         pad_h, pad_w = -h % INPUT_MULTIPLE, -w % INPUT_MULTIPLE
         if pad_h or pad_w:  # zeros: the image's mean, as the convolutions' own padding
