@@ -1,7 +1,10 @@
 """Real photographs (``make bench STRECHA=PATH``): the Strecha MVS sequences with their
 ground-truth cameras, the GIFT paper's Table 6 and more.
 
-For every descriptor (``--descriptors``), at the same extraction settings, on each sequence:
+For every descriptor (``--descriptors``), at the same extraction settings, on each sequence
+(an entry ``NAME@R`` is descriptor NAME matched with Lowe's ratio test at R, as hloc's
+``NN-ratio`` and COLMAP match SIFT; the others by mutual nearest neighbours alone, as
+``gift match`` does by default):
 
 - relative pose (``gift pose-eval``'s code, poselib at 1 px of the image as described:
   4.8 px of a 3072 px image described at 640 px): the paper's Table 6 (mean and
@@ -61,6 +64,7 @@ from giftcli.features.presets import DEFAULT_SETTINGS, ExtractSettings
 from giftcli.io.features_file import H5FeatureSink, read_features
 from giftcli.io.h5_reading import read_attrs
 from giftcli.io.images import ImageError
+from giftcli.matching.mutual_nn import MatchConfig
 from giftcli.matching.pairs import write_pairs
 from giftcli.runtime.atomic import atomic_write_text
 from giftcli.sfm.colmap_import import import_colmap
@@ -72,6 +76,7 @@ TEST = ("entry-P10", "castle-P19", "castle-P30")
 SEQUENCES = CHOICE + TEST
 DESCRIPTORS = (
     "sift",
+    "sift@0.8",
     "xfeat",
     "gift-dw",
     "gift",
@@ -202,6 +207,7 @@ def evaluate_descriptor(
         "extraction": vars(config.extraction),
         "estimator": config.estimator,
         "threshold_px": config.threshold_px,
+        "matcher": json.loads(config.matcher.to_json()),
         "rolled": str(rolled),
         "rolled_pairs": f"|i - j| <= {NEIGHBOURS}",
     }
@@ -242,6 +248,24 @@ def evaluate_descriptor(
         figures["reconstruction"] = model_figures(model, truth)
     atomic_write_text(cache, json.dumps({"settings": settings, "figures": figures}) + "\n")
     return figures
+
+
+def parse_entry(entry: str) -> tuple[str, float | None]:
+    """A ``--descriptors`` entry, ``NAME`` or ``NAME@R``, as (descriptor, Lowe ratio or None).
+
+    Raises:
+        click.BadParameter: a ratio that is not a number in (0, 1].
+    """
+    name, _, ratio = entry.partition("@")
+    if not ratio:
+        return name, None
+    try:
+        value = float(ratio)
+    except ValueError:
+        value = math.nan
+    if not 0 < value <= 1:
+        raise click.BadParameter(f"{entry!r}: the ratio after @ must be in (0, 1]")
+    return name, value
 
 
 def descriptor_identity(name: str, weights: Path | None) -> dict:
@@ -365,8 +389,8 @@ def write_report(
     size = f"{settings.resize_max} px" if settings.resize_max else "full size"
     lines = [
         f"Strecha MVS: {settings.detector} keypoints (at most {settings.max_keypoints}) on "
-        f"images at {size}, mutual NN, poselib at {DEFAULT_THRESHOLD_PX:g} px of the images as "
-        "described; a failed pair counts as 180 deg. "
+        f"images at {size}, mutual NN (NAME@R: with Lowe's ratio R), poselib at "
+        f"{DEFAULT_THRESHOLD_PX:g} px of the images as described; a failed pair counts as 180 deg. "
         f"Choice sequences: {choice}; test sequences: {test}.\n",
         "## Table 6: mean rotation error on consecutive pairs (deg, median in brackets)\n",
         *table6(table, sequences),
@@ -438,6 +462,9 @@ def main(
     unknown = sorted(set(names) - set(SEQUENCES))
     if unknown:
         fail(f"--sequences: unknown {', '.join(unknown)}; choose from {', '.join(SEQUENCES)}")
+    entries = [d.strip() for d in descriptors.split(",")]
+    for entry in entries:
+        parse_entry(entry)  # a bad ratio fails before any work
     folders = sequence_folders(data, names)
     table: dict[str, dict] = {}
     try:
@@ -453,18 +480,23 @@ def main(
                                        "rolled": rolled / "pairs-rolled.txt"})  # fmt: skip
             write_pairs(prepared[name][1]["upright"], upright_pairs)
             write_pairs(prepared[name][1]["rolled"], rolled_pairs)
-        for descriptor in (d.strip() for d in descriptors.split(",")):
+        for entry in entries:
+            descriptor, ratio = parse_entry(entry)
             settings = ExtractSettings(descriptor, "dog", max_keypoints, resize_max=resize_max)
             config = PoseEvalConfig(
-                extraction=settings, weights=weights, device=device, precision=precision
+                matcher=MatchConfig(ratio=ratio),
+                extraction=settings,
+                weights=weights,
+                device=device,
+                precision=precision,
             )
             identity = descriptor_identity(descriptor, weights)
             for name, folder in folders.items():
                 if not quiet:
-                    click.echo(f"strecha: {descriptor}: {name}", err=True)
+                    click.echo(f"strecha: {entry}: {name}", err=True)
                 rolled, pairs = prepared[name]
-                work = results / f"{descriptor}-{resize_max}px-{max_keypoints}" / name
-                table.setdefault(descriptor, {})[name] = evaluate_descriptor(
+                work = results / f"{entry}-{resize_max}px-{max_keypoints}" / name
+                table.setdefault(entry, {})[name] = evaluate_descriptor(
                     folder, rolled, pairs, work, config, identity, with_rolled
                 )
         if colmap:

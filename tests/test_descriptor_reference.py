@@ -23,7 +23,8 @@ REFERENCE = Path(__file__).parent / "data" / "descriptor_reference.npz"
 KEYPOINT_ARRAYS = ("xy", "scores", "sizes", "angles", "octaves")
 TOLERANCE = 1e-5
 """Per element, on unit descriptors: other CPUs' kernels round differently (the file was
-written on AMD EPYC Zen 3, where a rerun agrees to the bit)."""
+written on AMD EPYC Zen 3, where a rerun agrees to the bit; ``gift-xf-lite``'s entry, made
+anew for its ``level_stride``, on AMD EPYC Zen 5)."""
 
 
 def describe(name: str, image: np.ndarray, keypoints: Keypoints) -> np.ndarray:

@@ -13,12 +13,15 @@ from test_invariance import rotate_clockwise
 from giftcli.features.descriptors import load_descriptor
 from giftcli.features.detectors import DoGDetector
 from giftcli.model.descriptor_models import build_model
-from giftcli.model.group_sampling import GIFT_GRID, GIFT_R_GRID
+from giftcli.model.group_features import fill_levels, group_features_from_warps
+from giftcli.model.group_sampling import GIFT_GRID, GIFT_R_GRID, warp_group
 from giftcli.model.group_windows import GroupWindow, select_windows, usable_depth, window_starts
+from giftcli.model.networks import VanillaCNN
 from giftcli.model.registry import architecture
 from giftcli.types import Keypoints
 
 DETECTOR = GroupWindow("detector", depth=8, reference_size=3.0)
+CPU = torch.device("cpu")
 
 
 def test_fixed_window_is_the_embedder_grid():
@@ -181,3 +184,43 @@ def test_half_octave_levels_sit_between_the_octaves():
     torch.testing.assert_close(out[0, 0, :, 0], feats[0, 0, [3, 5, 7, 9, 11], 0])
     assert GroupWindow.from_dict(window.to_dict()) == window
     assert "scale_substeps" not in GroupWindow("detector").to_dict()
+
+
+def test_a_level_stride_runs_the_backbone_on_every_other_level(texture):
+    """``level_stride`` 2: the warps of the odd levels are never made, the even levels'
+    features are those of the full pyramid, and each odd level's is the mean of its two
+    neighbours' (the coarsest level is computed whatever its parity)."""
+    window = GroupWindow("detector", depth=6, level_stride=2)
+    assert window.computed_levels(6) == (0, 2, 4, 5)
+    assert window.computed_levels(11) == (0, 2, 4, 6, 8, 10)
+    assert GroupWindow("detector", level_stride=4).computed_levels(11) == (0, 4, 8, 10)
+    assert GroupWindow.from_dict(window.to_dict()) == window
+    assert "level_stride" not in GroupWindow("detector").to_dict()  # manifests as they were
+    with pytest.raises(ValueError, match="level_stride"):
+        GroupWindow("detector", level_stride=0)
+    grid = window.sample_grid(GIFT_GRID)
+    kp = np.array([[50.0, 60.0], [200.3, 100.7], [120.0, 30.5]])
+    full = warp_group(texture, kp, grid)
+    levels = window.computed_levels(grid.num_scales)
+    part = warp_group(texture, kp, grid, levels)
+    r = grid.num_rotations
+    assert part.levels == levels and len(part.images) == len(levels) * r
+    for i, level in enumerate(levels):  # the same warps (the cumulative blur chain kept)
+        for j in range(r):
+            np.testing.assert_array_equal(part.images[i * r + j], full.images[level * r + j])
+            np.testing.assert_array_equal(part.points[i * r + j], full.points[level * r + j])
+    torch.manual_seed(0)
+    cnn = VanillaCNN().eval()
+    with torch.no_grad():
+        everything = group_features_from_warps(cnn, full, CPU)
+        filled = group_features_from_warps(cnn, part, CPU)
+    assert filled.shape == everything.shape == (3, 32, grid.num_scales, r)
+    torch.testing.assert_close(filled[:, :, list(levels)], everything[:, :, list(levels)])
+    for odd in (1, 3):
+        mean = (everything[:, :, odd - 1] + everything[:, :, odd + 1]) / 2
+        torch.testing.assert_close(filled[:, :, odd], mean)
+        assert not torch.allclose(filled[:, :, odd], everything[:, :, odd], atol=1e-3)
+    with pytest.raises(ValueError, match="not increasing levels"):
+        warp_group(texture, kp, grid, (2, 0))
+    with pytest.raises(ValueError, match="do not span"):
+        fill_levels(filled[:, :, :3], (0, 2, 4), grid.num_scales)

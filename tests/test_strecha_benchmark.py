@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from giftcli.evaluation.ground_truth import load_ground_truth, write_strecha_camera
+from giftcli.io.h5_reading import read_attrs
 
 ROOT = Path(__file__).parents[1]
 SCRIPT = ROOT / "benchmarks" / "strecha.py"
@@ -39,11 +40,20 @@ def run(*args: str) -> subprocess.CompletedProcess:
 def test_the_benchmark_reports_poses_rolled_pairs_and_a_reconstruction(tmp_path):
     data, results = release_copy(tmp_path), tmp_path / "results"
     common = ["--data", str(data), "--results", str(results), "--sequences", "fountain-P11"]
-    done = run(*common, "--descriptors", "sift", "--max-keypoints", "1024", "--no-colmap", "-q")
+    entries = ["--descriptors", "sift,sift@0.8", "--max-keypoints", "1024", "--no-colmap", "-q"]
+    done = run(*common, *entries)
     assert done.returncode == 0, done.stderr
     report = (results / "strecha.md").read_text()
     assert "| fountain-P11 | " in report and "| 0.821 | 1.268 | 0.587 |" in report  # the paper's
     doc = json.loads((results / "strecha.json").read_text())
+    # sift@0.8: the same features matched with Lowe's ratio test, as a row of its own
+    plain, ratio = (
+        read_attrs(results / f"{e}-640px-1024" / "fountain-P11" / "upright" / "matches-sift.h5")
+        for e in ("sift", "sift@0.8")
+    )
+    assert json.loads(plain["matcher_config"])["ratio"] is None
+    assert json.loads(ratio["matcher_config"])["ratio"] == 0.8
+    assert "| sift@0.8 | " in report and "sift@0.8" in doc["table"]
     figures = doc["table"]["sift"]["fountain-P11"]
     assert len(figures["upright"]["pose_error"]) == 28  # every pair of 8 views
     assert figures["upright"]["gap"].count(1) == 7
@@ -56,7 +66,7 @@ def test_the_benchmark_reports_poses_rolled_pairs_and_a_reconstruction(tmp_path)
     # A rerun reports from what the first kept, without the work.
     cache = results / "sift-640px-1024" / "fountain-P11" / "figures.json"
     stamp = cache.stat().st_mtime_ns
-    again = run(*common, "--descriptors", "sift", "--max-keypoints", "1024", "--no-colmap", "-q")
+    again = run(*common, *entries)
     assert again.returncode == 0 and cache.stat().st_mtime_ns == stamp
     assert json.loads((results / "strecha.json").read_text())["table"] == doc["table"]
 
@@ -68,3 +78,5 @@ def test_missing_data_says_where_to_get_it(tmp_path):
     (tmp_path / "release").mkdir()
     done = run("--data", str(tmp_path / "release"), "--sequences", "castle-P19", "--no-colmap")
     assert done.returncode != 0 and "no sequence castle-P19" in done.stderr
+    done = run("--data", str(tmp_path / "release"), "--descriptors", "sift@1.5", "--no-colmap")
+    assert done.returncode != 0 and "the ratio after @ must be in (0, 1]" in done.stderr

@@ -185,11 +185,13 @@ class GIFTModel(LearnedModel):
         device = next(self.parameters()).device
         window = self.settings.window
         grid = window.sample_grid(self.grid)
+        levels = None
         if window.mode != "fixed":
             height, width = image.shape[:2]
             depth = usable_depth(width, height, grid, self.extractor.stride)
             grid = replace(grid, num_scales=max(depth, window.span(self.grid)))
-        warps = warp_group(image, keypoints, grid)
+            levels = window.computed_levels(grid.num_scales)
+        warps = warp_group(image, keypoints, grid, levels)
         cnn = group_features_plan(self.extractor, warps, device, batched, self.compute_dtype)
 
         def finish(results: list[torch.Tensor]) -> torch.Tensor:

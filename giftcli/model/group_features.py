@@ -31,6 +31,25 @@ def sample_feature_map(fmap: torch.Tensor, points: torch.Tensor, stride: int) ->
     return out[:, :, 0].transpose(1, 2)
 
 
+def fill_levels(feats: torch.Tensor, levels: tuple[int, ...], depth: int) -> torch.Tensor:
+    """(N, C, len(levels), R) features of the scale levels ``levels`` -> (N, C, depth, R):
+    a level between two of them linear in the level index between theirs (``levels``
+    increasing from 0 to ``depth - 1``)."""
+    if len(levels) == depth:
+        return feats
+    if levels[0] != 0 or levels[-1] != depth - 1:
+        raise ValueError(f"levels {levels} do not span the {depth} levels to fill")
+    full = []
+    for level in range(depth):
+        hi = int(np.searchsorted(levels, level))  # first computed level >= this one
+        if levels[hi] == level:
+            full.append(feats[:, :, hi])
+            continue
+        t = (level - levels[hi - 1]) / (levels[hi] - levels[hi - 1])
+        full.append(torch.lerp(feats[:, :, hi - 1], feats[:, :, hi], t))
+    return torch.stack(full, dim=2)
+
+
 def _run_cnn(
     cnn: VanillaCNN, images: list[np.ndarray], device: torch.device, dtype: torch.dtype
 ) -> torch.Tensor:
@@ -44,7 +63,9 @@ def group_features_from_warps(
     batched: bool = True,
     dtype: torch.dtype = torch.float32,
 ) -> torch.Tensor:
-    """Run the CNN over prepared warps and sample it at their keypoints (differentiable).
+    """Run the CNN over prepared warps and sample it at their keypoints (differentiable);
+    the scale levels that were not warped (:attr:`GroupWarps.levels`) are filled in
+    between those that were (:func:`fill_levels`).
 
     Warps that share an output size (at each scale, the +-90, the +-45 and the 0
     degree warps) go through the CNN as one batch, the batches side by side in
@@ -83,14 +104,15 @@ def group_features_plan(
     def finish(results: list[torch.Tensor]) -> torch.Tensor:
         if n == 0:
             return torch.zeros(0, channels, grid.num_scales, grid.num_rotations, device=device)
-        per_element: list[torch.Tensor | None] = [None] * grid.size
+        per_element: list[torch.Tensor | None] = [None] * len(warps.images)
         for members, feats in zip(batches, results, strict=True):
             for k, f in zip(members, feats, strict=True):
                 per_element[k] = f
         # each element's (N, C) is a transposed view of a contiguous (C, N): stacked as
         # such (G, C, N), a copy of whole rows, then viewed as (N, C, G)
         feats = torch.stack([f.t() for f in per_element]).permute(2, 1, 0)  # scale-major G
-        return feats.reshape(n, channels, grid.num_scales, grid.num_rotations)
+        feats = feats.reshape(n, channels, len(warps.levels), grid.num_rotations)
+        return fill_levels(feats, warps.levels, grid.num_scales)
 
     return JobPlan([functools.partial(run, members) for members in batches], finish)
 

@@ -140,18 +140,30 @@ def warp_points(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
 class GroupWarps:
     """The warped images of one input and the keypoints moved into each of them.
 
-    ``images[k]`` and ``points[k]`` belong to group element k, scale-major:
-    ``k = scale_index * grid.num_rotations + rotation_index``.
+    ``levels`` are the scale levels of ``grid`` that were warped (all of them unless
+    :func:`warp_group` was told otherwise), and ``images[k]`` and ``points[k]`` belong to
+    their k-th element, scale-major: ``k = i * grid.num_rotations + rotation_index`` for
+    the scale level ``levels[i]``.
     """
 
     grid: GroupGrid
     images: list[np.ndarray]
     affines: list[np.ndarray]
     points: list[np.ndarray]
+    levels: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        self.levels = self.levels or tuple(range(self.grid.num_scales))
 
 
-def warp_group(image: np.ndarray, keypoints: np.ndarray, grid: GroupGrid) -> GroupWarps:
-    """Warp an image and its keypoints by every element of ``grid``.
+def warp_group(
+    image: np.ndarray,
+    keypoints: np.ndarray,
+    grid: GroupGrid,
+    levels: tuple[int, ...] | None = None,
+) -> GroupWarps:
+    """Warp an image and its keypoints by every element of ``grid`` (of its scale levels
+    ``levels`` alone, when given: the others are not warped).
 
     With ``grid.blur == "cumulative"``, before the warps of each scale level after the
     first the working image is blurred once more (5x5, sigma 1.5) at full resolution,
@@ -167,17 +179,23 @@ def warp_group(image: np.ndarray, keypoints: np.ndarray, grid: GroupGrid) -> Gro
         image: (H, W, 3) uint8 RGB image.
         keypoints: (N, 2) float keypoints in pixel-centre coordinates.
         grid: the group elements to sample.
+        levels: increasing scale levels of ``grid`` to warp (default: all).
     """
     if image.ndim != 3 or image.dtype != np.uint8:
         raise ValueError(f"expected an (H, W, 3) uint8 image, got {image.shape} {image.dtype}")
+    levels = tuple(range(grid.num_scales)) if levels is None else tuple(levels)
+    if not levels or list(levels) != sorted(set(levels) & set(range(grid.num_scales))):
+        raise ValueError(f"levels {levels} are not increasing levels of {grid.num_scales}")
     height, width = image.shape[:2]
     keypoints = np.asarray(keypoints, np.float64).reshape(-1, 2)
     work = image
     images, affines, points = [], [], []
-    for si, scale in enumerate(grid.scales):
+    for si, scale in enumerate(grid.scales[: levels[-1] + 1]):
         if si > 0 and grid.blur == "cumulative":
             work = cv2.GaussianBlur(work, BLUR_KERNEL, BLUR_SIGMA)
-        elif si > 0:
+        if si not in levels:
+            continue
+        if si > 0 and grid.blur == "area":
             work = cv2.GaussianBlur(image, (0, 0), np.sqrt((1.0 / scale**2 - 1.0) / 12.0))
         for angle in grid.rotations_deg:
             affine, size = group_affine(width, height, scale, angle)
@@ -192,4 +210,4 @@ def warp_group(image: np.ndarray, keypoints: np.ndarray, grid: GroupGrid) -> Gro
             images.append(warped)
             affines.append(affine)
             points.append(warp_points(affine, keypoints))
-    return GroupWarps(grid=grid, images=images, affines=affines, points=points)
+    return GroupWarps(grid, images, affines, points, levels)

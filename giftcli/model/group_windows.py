@@ -22,6 +22,10 @@ With ``interpolate`` the start is not rounded: the window's features are interpo
 linearly between the neighbouring whole-step windows, so that a descriptor changes
 smoothly with the measured scale and angle instead of jumping between 45-degree bins.
 
+With ``level_stride`` k > 1 the backbone runs on every k-th level of the pyramid from
+the finest (and on the coarsest) alone; the levels between are filled in linearly
+between those (:func:`giftcli.model.group_features.fill_levels`), their warps never made.
+
 The ``scale`` window moves the scale window only: the rotations stay the fixed
 window's (-90 .. 90 deg for ``gift``, sampled as such), for cameras that stay upright.
 
@@ -53,6 +57,7 @@ class GroupWindow:
     reference_size: float = 3.0
     interpolate: bool = False
     scale_substeps: int = 1
+    level_stride: int = 1
 
     def __post_init__(self) -> None:
         if self.mode not in WINDOWS:
@@ -61,6 +66,8 @@ class GroupWindow:
             raise ValueError(f"reference_size must be > 0, got {self.reference_size}")
         if self.scale_substeps < 1:
             raise ValueError(f"scale_substeps must be >= 1, got {self.scale_substeps}")
+        if self.level_stride < 1:
+            raise ValueError(f"level_stride must be >= 1, got {self.level_stride}")
 
     def to_dict(self) -> dict:
         d = {
@@ -71,7 +78,14 @@ class GroupWindow:
         }
         if self.scale_substeps != 1:  # manifests from before the setting stay as they were
             d["scale_substeps"] = self.scale_substeps
+        if self.level_stride != 1:  # (as above)
+            d["level_stride"] = self.level_stride
         return d
+
+    def computed_levels(self, depth: int) -> tuple[int, ...]:
+        """The levels of a ``depth``-level pyramid that the backbone runs on: every
+        ``level_stride``-th from the finest, and the coarsest."""
+        return tuple(sorted({*range(0, depth, self.level_stride), depth - 1}))
 
     def follows_orientation(self, embed: GroupGrid) -> bool:
         """Whether the rotation window moves with the detector's orientation (a cyclic
@@ -92,6 +106,7 @@ class GroupWindow:
             float(d["reference_size"]),
             bool(d.get("interpolate", False)),
             int(d.get("scale_substeps", 1)),
+            int(d.get("level_stride", 1)),
         )
 
     def sample_grid(self, embed: GroupGrid) -> GroupGrid:

@@ -38,7 +38,8 @@ class DescriptorSpec:
     and centre without the group CNNs, on 4 quarter turns instead of 8 eighth turns, the
     centre read at two reference sizes (3 and 6 px) on the same warps; ``gift-xf-lite``
     ``gift-xf-fast`` on 32 px patches of the same extent, read by a copy of XFeat's network
-    distilled toward the published one's features on the 64 px patches; ``gift-xf-s`` that
+    distilled toward the published one's features on the 64 px patches, XFeat run on every
+    other level of the warps' pyramid (the levels between filled in); ``gift-xf-s`` that
     group upright, its patches read by a backbone distilled for upright patches, and
     XFeat's own feature beside them (the shares chosen on the validation splits).
     ``compare`` marks the descriptors ``gift bench`` runs by default.
@@ -102,6 +103,7 @@ _GIFT_XF_FAST = ModelSettings(
 )
 _GIFT_XF_LITE = replace(
     _GIFT_XF_FAST,
+    window=replace(_GIFT_XF_FAST.window, level_stride=2),
     patch=PatchReading(size=32, extent=8.0, share=0.2, blocks=XFEAT_BLOCKS),
 )
 _GIFT_XF_S = replace(
