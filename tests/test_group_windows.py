@@ -223,4 +223,4 @@ def test_a_level_stride_runs_the_backbone_on_every_other_level(texture):
     with pytest.raises(ValueError, match="not increasing levels"):
         warp_group(texture, kp, grid, (2, 0))
     with pytest.raises(ValueError, match="do not span"):
-        fill_levels(filled[:, :, :3], (0, 2, 4), grid.num_scales)
+        fill_levels(torch.zeros(grid.num_scales, 2), (0, 2, 4))

@@ -11,6 +11,7 @@ coordinate ``2 (x_f + 0.5) / W_f - 1`` is that same position).
 from __future__ import annotations
 
 import functools
+import itertools
 from collections import defaultdict
 
 import numpy as np
@@ -31,23 +32,16 @@ def sample_feature_map(fmap: torch.Tensor, points: torch.Tensor, stride: int) ->
     return out[:, :, 0].transpose(1, 2)
 
 
-def fill_levels(feats: torch.Tensor, levels: tuple[int, ...], depth: int) -> torch.Tensor:
-    """(N, C, len(levels), R) features of the scale levels ``levels`` -> (N, C, depth, R):
-    a level between two of them linear in the level index between theirs (``levels``
-    increasing from 0 to ``depth - 1``)."""
-    if len(levels) == depth:
-        return feats
+def fill_levels(feats: torch.Tensor, levels: tuple[int, ...]) -> None:
+    """Fill in, in place, the scale levels of ``feats`` (levels on axis 0) that are not in
+    ``levels``: a level between two of them linear in the level index between theirs
+    (``levels`` increasing, from the first level to the last)."""
+    depth = len(feats)
     if levels[0] != 0 or levels[-1] != depth - 1:
         raise ValueError(f"levels {levels} do not span the {depth} levels to fill")
-    full = []
-    for level in range(depth):
-        hi = int(np.searchsorted(levels, level))  # first computed level >= this one
-        if levels[hi] == level:
-            full.append(feats[:, :, hi])
-            continue
-        t = (level - levels[hi - 1]) / (levels[hi] - levels[hi - 1])
-        full.append(torch.lerp(feats[:, :, hi - 1], feats[:, :, hi], t))
-    return torch.stack(full, dim=2)
+    for lo, hi in itertools.pairwise(levels):
+        for level in range(lo + 1, hi):
+            torch.lerp(feats[lo], feats[hi], (level - lo) / (hi - lo), out=feats[level])
 
 
 def _run_cnn(
@@ -104,15 +98,15 @@ def group_features_plan(
     def finish(results: list[torch.Tensor]) -> torch.Tensor:
         if n == 0:
             return torch.zeros(0, channels, grid.num_scales, grid.num_rotations, device=device)
-        per_element: list[torch.Tensor | None] = [None] * len(warps.images)
-        for members, feats in zip(batches, results, strict=True):
-            for k, f in zip(members, feats, strict=True):
-                per_element[k] = f
-        # each element's (N, C) is a transposed view of a contiguous (C, N): stacked as
-        # such (G, C, N), a copy of whole rows, then viewed as (N, C, G)
-        feats = torch.stack([f.t() for f in per_element]).permute(2, 1, 0)  # scale-major G
-        feats = feats.reshape(n, channels, len(warps.levels), grid.num_rotations)
-        return fill_levels(feats, warps.levels, grid.num_scales)
+        # one (S, R, C, N) buffer, viewed as (N, C, S, R): each element's (N, C) is a
+        # transposed view of a contiguous (C, N), copied in as whole rows
+        feats = torch.empty(grid.num_scales, grid.num_rotations, channels, n, device=device)
+        for members, batch in zip(batches, results, strict=True):
+            for k, f in zip(members, batch, strict=True):
+                level, rotation = divmod(k, grid.num_rotations)
+                feats[warps.levels[level], rotation] = f.t()
+        fill_levels(feats, warps.levels)
+        return feats.permute(3, 2, 0, 1)
 
     return JobPlan([functools.partial(run, members) for members in batches], finish)
 
