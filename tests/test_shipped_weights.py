@@ -38,8 +38,8 @@ MIN_PRECISION = {
 }
 """Each model must reach this precision and ten times the measured chance level: a few
 points under what the shipped weights measure (fp32, Intel Xeon Ice Lake: gift-dw 0.966,
-gift-r 0.965, gift-xf 0.967, gift-xf-fast 0.969 (AMD EPYC Zen 3) and gift-xf-lite 0.969
-(AMD EPYC, family 23), gift 0.471, vcnn 0.062; bf16 within a point of these), so that a
+gift-r 0.965, gift-xf 0.967, gift-xf-fast 0.969 (AMD EPYC Zen 3) and gift-xf-lite 0.966
+(AMD EPYC Zen 5), gift 0.471, vcnn 0.062; bf16 within a point of these), so that a
 ``gift-dw``, ``gift-r``, ``gift-xf``, ``gift-xf-fast`` or ``gift-xf-lite`` that lost its
 rotation invariance fails."""
 
@@ -110,7 +110,7 @@ def test_gift_s_reads_the_gift_dw_weights_upright() -> None:
 def test_gift_xf_matches_a_2x_zoom_that_xfeat_misses() -> None:
     """``gift-xf``'s keypoint patches carry XFeat's features across a 2x zoom (measured
     as above, fp32, AMD EPYC Zen 3: ``gift-xf-s`` 0.537, ``gift-xf-fast`` 0.553,
-    ``gift-xf`` 0.477, ``xfeat`` 0.235, and ``gift-xf-lite`` 0.576 (AMD EPYC, family 23);
+    ``gift-xf`` 0.477, ``xfeat`` 0.235, and ``gift-xf-lite`` 0.563 (AMD EPYC Zen 5);
     read on whole-image warps alone, the upright reading had 0.092)."""
     xfeat = zoom_scores("xfeat")[0]
     for name in ("gift-xf-s", "gift-xf-fast", "gift-xf-lite", "gift-xf"):
