@@ -224,3 +224,10 @@ def test_a_level_stride_runs_the_backbone_on_every_other_level(texture):
         warp_group(texture, kp, grid, (2, 0))
     with pytest.raises(ValueError, match="do not span"):
         fill_levels(torch.zeros(grid.num_scales, 2), (0, 2, 4))
+    # differentiable: a filled level passes its gradient half to each neighbour
+    computed = torch.ones(3, 2, requires_grad=True)
+    feats = torch.zeros(5, 2)
+    feats[[0, 2, 4]] = computed
+    fill_levels(feats, (0, 2, 4))
+    feats[1].sum().backward()
+    torch.testing.assert_close(computed.grad, torch.tensor([[0.5, 0.5], [0.5, 0.5], [0.0, 0.0]]))

@@ -41,7 +41,7 @@ def fill_levels(feats: torch.Tensor, levels: tuple[int, ...]) -> None:
         raise ValueError(f"levels {levels} do not span the {depth} levels to fill")
     for lo, hi in itertools.pairwise(levels):
         for level in range(lo + 1, hi):
-            torch.lerp(feats[lo], feats[hi], (level - lo) / (hi - lo), out=feats[level])
+            feats[level] = torch.lerp(feats[lo], feats[hi], (level - lo) / (hi - lo))
 
 
 def _run_cnn(
