@@ -462,9 +462,8 @@ def main(
     unknown = sorted(set(names) - set(SEQUENCES))
     if unknown:
         fail(f"--sequences: unknown {', '.join(unknown)}; choose from {', '.join(SEQUENCES)}")
-    entries = [d.strip() for d in descriptors.split(",")]
-    for entry in entries:
-        parse_entry(entry)  # a bad ratio fails before any work
+    # parsed before any work, so that a bad ratio fails at once
+    entries = {entry: parse_entry(entry) for entry in (d.strip() for d in descriptors.split(","))}
     folders = sequence_folders(data, names)
     table: dict[str, dict] = {}
     try:
@@ -480,8 +479,7 @@ def main(
                                        "rolled": rolled / "pairs-rolled.txt"})  # fmt: skip
             write_pairs(prepared[name][1]["upright"], upright_pairs)
             write_pairs(prepared[name][1]["rolled"], rolled_pairs)
-        for entry in entries:
-            descriptor, ratio = parse_entry(entry)
+        for entry, (descriptor, ratio) in entries.items():
             settings = ExtractSettings(descriptor, "dog", max_keypoints, resize_max=resize_max)
             config = PoseEvalConfig(
                 matcher=MatchConfig(ratio=ratio),
